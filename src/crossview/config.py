@@ -1,0 +1,223 @@
+"""Typed configuration with a default for every parameter the method names.
+
+`WS/config.yaml` holds only what the user changes; every missing key takes the
+default below (the seed chapter's value where it gives one, cited by section).
+Unknown keys, wrong types and out-of-range values are `InputError`s naming the key.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from crossview.errors import InputError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class PairRankingConfig(_Section):
+    """Pair matchability model (seed 3.1, ref [23]): each term is a score in [0, 1]."""
+
+    top_k: int = Field(5, ge=1, le=100, description="stereo pairs kept (seed: top five)")
+    best_intersection_deg: float = Field(15.0, gt=0, le=60)
+    min_intersection_deg: float = Field(3.0, ge=0, le=60)
+    max_intersection_deg: float = Field(40.0, gt=0, le=90)
+    sun_angle_sigma_deg: float = Field(10.0, gt=0)
+    time_sigma_days: float = Field(365.0, gt=0)
+    max_off_nadir_deg: float = Field(40.0, gt=0, le=60)
+
+
+class SgmConfig(_Section):
+    census_window: int = Field(7, ge=3, le=15, description="odd window side of the census cost")
+    paths: Literal[8, 16] = 8
+    p1: float = Field(10.0, gt=0, description="penalty for |d - d'| = 1")
+    p2: float = Field(120.0, gt=0, description="penalty for larger disparity jumps")
+    pyramid_levels: int = Field(3, ge=1, le=8, description="hierarchical SGM levels (coarse to fine)")
+    lr_max_diff_px: float = Field(1.0, ge=0, description="left-right consistency tolerance")
+    subpixel: bool = True
+    tile_size_px: int = Field(1024, ge=128, le=8192)
+    tile_overlap_px: int = Field(64, ge=0, le=1024)
+    disparity_margin_px: float = Field(8.0, ge=0)
+
+
+class FusionConfig(_Section):
+    method: Literal["adaptive", "median"] = "adaptive"
+    window_px: int = Field(5, ge=1, le=51, description="neighbourhood of the ortho-guided fusion")
+    color_sigma: float = Field(12.0, gt=0, description="ortho colour similarity scale (DN)")
+    height_sigma_m: float = Field(1.0, gt=0)
+    min_support: int = Field(2, ge=1, description="pair DSMs that must agree for a cell")
+
+
+class SatelliteConfig(_Section):
+    gsd_m: float | None = Field(None, gt=0, le=10, description="DSM/ortho cell size; default: the images' GSD")
+    height_range_m: tuple[float, float] | None = Field(None, description="scene height range; default: from RPC + tie points")
+    rpc_bias: Literal["shift", "affine"] = "shift"
+    tie_points_max: int = Field(4000, ge=50)
+    coregister_search_m: float = Field(5.0, ge=0, description="+- dx, dy search of the pair-DSM co-registration")
+    pairs: PairRankingConfig = PairRankingConfig()
+    sgm: SgmConfig = SgmConfig()
+    fusion: FusionConfig = FusionConfig()
+    ndvi_tree_threshold: float = Field(0.3, ge=-1, le=1)
+
+
+class BundleConfig(_Section):
+    local_window: int = Field(10, ge=2, le=200, description="keyframes in the local BA")
+    full_every: int = Field(20, ge=1, description="full BA every N new keyframes")
+    refine_focal: bool = True
+    refine_principal_point: bool = True
+    refine_distortion: bool = True
+    loss: Literal["cauchy", "huber", "soft_l1", "trivial"] = "cauchy"
+    loss_scale_px: float = Field(1.0, gt=0)
+    gps_sigma_m: float = Field(5.0, gt=0, description="weak GPS prior when gps.csv exists")
+
+
+class DenseGroundConfig(_Section):
+    neighbours: int = Field(4, ge=1, le=20)
+    max_image_size: int = Field(960, ge=64)
+    consistency_views: int = Field(2, ge=1, description="views that must agree for a depth to be kept")
+    consistency_rel_depth: float = Field(0.01, gt=0, lt=1)
+
+
+class GroundConfig(_Section):
+    frame_stride: int = Field(1, ge=1, description="use every n-th video frame")
+    max_frames: int | None = Field(None, ge=2)
+    features: Literal["orb", "sift"] = "orb"
+    n_features: int = Field(3000, ge=100)
+    focal_guess_px: float | None = Field(None, gt=0, description="default: 0.8 x image width, or EXIF")
+    init_min_parallax_deg: float = Field(1.0, gt=0)
+    search_window_px: float = Field(20.0, gt=0, description="projection-guided search radius")
+    min_tracked: int = Field(50, ge=6, description="below this a frame falls back to PnP-RANSAC")
+    keyframe_min_ratio: float = Field(0.9, gt=0, le=1, description="new keyframe when tracked/ref below this")
+    ransac_px: float = Field(2.0, gt=0)
+    bundle: BundleConfig = BundleConfig()
+    dense: DenseGroundConfig = DenseGroundConfig()
+
+
+class RegistrationConfig(_Section):
+    """Cross-view registration, seed section 3.3."""
+
+    tophat_size_m: float = Field(60.0, gt=0, description="white top-hat element: the largest expected building")
+    min_building_height_m: float = Field(2.5, gt=0)
+    min_building_area_m2: float = Field(40.0, ge=0)
+    ndvi_tree_threshold: float = Field(0.3, ge=-1, le=1)
+    normal_k: int = Field(16, ge=4, le=200, description="neighbours of the PCA normals")
+    vertical_tolerance_deg: float = Field(15.0, gt=0, lt=90)
+    grid_m: float = Field(0.5, gt=0, description="cell of the horizontal projection")
+    min_segment_points: int = Field(200, ge=1, description="ground segments smaller than this are dropped")
+    camera_height_m: float = Field(2.0, gt=0, description="metric scale without GPS")
+    scale_tolerance: float = Field(0.1, ge=0, lt=1, description="+- residual scale searched")
+    rotation_step_deg: float = Field(3.0, gt=0, le=45, description="seed 3.3.2: 3 deg")
+    group_size: int = Field(10, ge=1, description="seed 3.3.2: c")
+    radius_fraction: float = Field(0.1, gt=0, le=1, description="seed 3.3.2: 1/10 of the trajectory")
+    max_mean_error_m: float = Field(2.0, gt=0, description="seed 3.3.2: 2 m")
+    k_adjacent: int = Field(3, ge=1, description="Eq. 2: k adjacent segments")
+    d_th_m: float = Field(1.0, gt=0, description="Eq. 2: d_th")
+    theta_th_deg: float = Field(10.0, gt=0, description="Eq. 3: 10 deg")
+    t_th_m: float = Field(100.0, gt=0, description="Eq. 3: 100 m")
+    p1_factor: float = Field(2.0, ge=0, description="Eq. 4: p1 = 2h")
+    h_fraction: float = Field(0.01, gt=0, description="Eq. 4: h = boundary points / 100")
+    pose_prior_sigma_m: float = Field(0.5, gt=0, description="pose-refinement BA prior")
+    icp_baseline: bool = True
+
+
+class MeshConfig(_Section):
+    merge_distance_m: float = Field(0.05, ge=0)
+    satellite_grid_m: float | None = Field(None, gt=0, description="default: the DSM cell")
+    sigma_m: float = Field(0.3, gt=0, description="soft-visibility depth scale")
+    alpha_vis: float = Field(32.0, gt=0, description="weight of one ray (Labatut 2009)")
+    satellite_ray_weight: float = Field(1.0, gt=0)
+    quality_lambda: float = Field(1.0, ge=0, description="surface-quality term weight")
+    min_component_faces: int = Field(100, ge=0)
+    max_edge_factor: float = Field(8.0, gt=1, description="drop faces with an edge over factor x median")
+    tile_size_m: float = Field(250.0, gt=10)
+    tile_overlap_m: float = Field(10.0, ge=0)
+    poisson_baseline: bool = True
+    poisson_depth: int = Field(10, ge=5, le=14)
+
+
+class TextureConfig(_Section):
+    ortho_weight: float = Field(4.0, gt=0, description="data-term balance of the orthophoto")
+    ortho_upsample: int = Field(4, ge=1, le=32)
+    up_facing_deg: float = Field(30.0, ge=0, le=90, description="faces this close to up default to the ortho")
+    potts_weight: float = Field(10.0, ge=0)
+    global_adjustment: bool = True
+    local_poisson: bool = True
+    atlas_size: int = Field(4096, ge=256, le=16384)
+    glb: bool = True
+
+
+class EvaluationConfig(_Section):
+    mesh_tau_m: float = Field(0.5, gt=0)
+    facade_tau_m: float = Field(0.25, gt=0)
+    registration_tol_m: float = Field(1.0, gt=0)
+    registration_tol_deg: float = Field(2.0, gt=0)
+
+
+class ExecutorConfig(_Section):
+    n_workers: int = Field(2, ge=1, le=512)
+    threads_per_worker: int = Field(1, ge=1, le=64)
+    memory_limit: str = "auto"
+    retries: int = Field(2, ge=0, le=10, description="re-runs of a task whose worker died")
+
+
+class Config(_Section):
+    satellite: SatelliteConfig = SatelliteConfig()
+    ground: GroundConfig = GroundConfig()
+    registration: RegistrationConfig = RegistrationConfig()
+    mesh: MeshConfig = MeshConfig()
+    texture: TextureConfig = TextureConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
+    executor: ExecutorConfig = ExecutorConfig()
+
+    def section_hash(self, name: str) -> str:
+        """Digest of one section: a stage is stale when its section changed."""
+        data = getattr(self, name).model_dump(mode="json")
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _first_error_line(err: ValidationError) -> str:
+    e = err.errors()[0]
+    key = ".".join(str(p) for p in e["loc"]) or "<root>"
+    if e["type"] == "extra_forbidden":
+        return f"unknown key '{key}'"
+    got = e.get("input")
+    shown = repr(got) if not isinstance(got, dict) else "a mapping"
+    return f"key '{key}': {e['msg']} (got {shown})"
+
+
+def parse_config(data: Any, source: str | Path = "config") -> Config:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise InputError("top level must be a mapping of sections", source)
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        raise InputError(_first_error_line(err), source) from None
+
+
+def load_config(path: str | Path) -> Config:
+    """Read `config.yaml`; a missing file means all defaults."""
+    path = Path(path)
+    if not path.exists():
+        return Config()
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise InputError(f"not valid YAML{where}", path) from None
+    except UnicodeDecodeError:
+        raise InputError("not a UTF-8 text file", path) from None
+    return parse_config(data, path)
+
+
+def dump_config(cfg: Config, only_changed: bool = True) -> str:
+    data = cfg.model_dump(mode="json", exclude_defaults=only_changed)
+    return yaml.safe_dump(data, sort_keys=False) if data else "{}\n"

@@ -1,0 +1,113 @@
+"""The one place stages hand independent work (pairs, tiles, frames) to Dask.
+
+`Executor(None)` starts a `LocalCluster` on first use (processes, so numba and
+GDAL work in parallel without the GIL); `Executor("tcp://host:port")` joins an
+existing scheduler; `Executor("sync")` runs tasks in-process, in order (tests,
+debugging, and jobs too small to be worth a cluster).
+"""
+from __future__ import annotations
+
+import logging
+from typing import Any, Callable, Iterable, Sequence
+
+from crossview.config import ExecutorConfig
+from crossview.errors import InputError
+from crossview.progress import progress
+
+log = logging.getLogger("crossview.executor")
+
+SYNC = "sync"
+
+
+class Executor:
+    def __init__(self, scheduler: str | None = None, cfg: ExecutorConfig | None = None):
+        self.scheduler = scheduler
+        self.cfg = cfg or ExecutorConfig()
+        self._client = None
+        self._cluster = None
+
+    # -- lifecycle ---------------------------------------------------------
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+    @property
+    def is_sync(self) -> bool:
+        return self.scheduler == SYNC
+
+    @property
+    def client(self):
+        """The Dask client, started lazily so stages with one task never pay for a cluster."""
+        if self._client is None and not self.is_sync:
+            from dask.distributed import Client, LocalCluster
+
+            if self.scheduler in (None, "", "local"):
+                self._cluster = LocalCluster(
+                    n_workers=self.cfg.n_workers,
+                    threads_per_worker=self.cfg.threads_per_worker,
+                    memory_limit=self.cfg.memory_limit,
+                    processes=True,
+                    dashboard_address=None,
+                    silence_logs=logging.ERROR,
+                )
+                self._client = Client(self._cluster)
+                log.info("local Dask cluster: %d workers", self.cfg.n_workers)
+            else:
+                try:
+                    self._client = Client(self.scheduler, timeout="10s")
+                except (OSError, TimeoutError) as err:
+                    raise InputError(f"cannot reach Dask scheduler ({err.__class__.__name__})",
+                                     self.scheduler) from None
+                log.info("Dask scheduler %s: %d workers", self.scheduler,
+                         len(self._client.scheduler_info().get("workers", {})))
+        return self._client
+
+    # -- work --------------------------------------------------------------
+    def map(self, fn: Callable[..., Any], items: Sequence[Any] | Iterable[Any], *,
+            desc: str = "", unit: str = "task", **kwargs: Any) -> list[Any]:
+        """`[fn(item, **kwargs) for item in items]`, in order, in parallel, with progress.
+
+        A task raising an exception is an error of the whole map: the first one is
+        re-raised here with its own type (an `InputError` stays exit code 2).
+        """
+        items = list(items)
+        if not items:
+            return []
+        if self.is_sync or len(items) == 1 and self._client is None:
+            return [fn(it, **kwargs) for it in progress(items, desc=desc, unit=unit)]
+
+        from dask.distributed import as_completed
+
+        client = self.client
+        futures = client.map(fn, items, pure=False, retries=self.cfg.retries,
+                             key=[f"{getattr(fn, '__name__', 'task')}-{i}-{id(items)}" for i in range(len(items))],
+                             **kwargs)
+        index = {f.key: i for i, f in enumerate(futures)}
+        results: list[Any] = [None] * len(items)
+        try:
+            with progress(total=len(items), desc=desc, unit=unit) as bar:
+                for fut in as_completed(futures):
+                    results[index[fut.key]] = fut.result()
+                    bar.update(1)
+        finally:
+            for f in futures:
+                f.release()
+        return results
+
+    def info(self) -> dict[str, Any]:
+        if self.is_sync:
+            return {"scheduler": SYNC, "workers": 1}
+        if self._client is None:
+            return {"scheduler": self.scheduler or "local", "workers": None}
+        workers = self._client.scheduler_info().get("workers", {})
+        return {"scheduler": self._client.scheduler.address, "workers": len(workers)}
