@@ -31,6 +31,9 @@ STAGE_DIRS = {
 @dataclass(frozen=True)
 class Workspace:
     root: Path
+    # Pipeline stages get a workspace with truth_allowed=False: only `evaluate`
+    # and `bench` may look at the truth, and this makes a slip loud.
+    truth_allowed: bool = True
 
     def __post_init__(self):
         object.__setattr__(self, "root", Path(self.root).resolve())
@@ -87,7 +90,12 @@ class Workspace:
     # --- truth (evaluate / bench only) -------------------------------------
     @property
     def truth_dir(self) -> Path:
+        if not self.truth_allowed:
+            raise PermissionError("pipeline stages must not read WS/truth/")
         return self.root / "truth"
+
+    def without_truth(self) -> "Workspace":
+        return Workspace(self.root, truth_allowed=False)
 
     def truth(self, name: str) -> Path:
         """dsm.tif, mesh.ply, trajectory.tum, intrinsics.json, buildings.geojson, ..."""
