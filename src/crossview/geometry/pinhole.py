@@ -31,6 +31,15 @@ def _points(x: np.ndarray, dim: int) -> np.ndarray:
     return x.reshape(-1, dim)
 
 
+def to_colmap_pixels(px: np.ndarray) -> np.ndarray:
+    """crossview pixels (n, 2) -> COLMAP pixels (keypoints, principal point)."""
+    return _points(px, 2) + _COLMAP_SHIFT
+
+
+def from_colmap_pixels(px: np.ndarray) -> np.ndarray:
+    return _points(px, 2) - _COLMAP_SHIFT
+
+
 def in_bounds(px: np.ndarray, width: int, height: int, margin: float = 0.0) -> np.ndarray:
     """True where a pixel coordinate falls on a pixel of a width x height image.
 
