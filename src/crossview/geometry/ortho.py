@@ -121,5 +121,5 @@ class OrthoCamera:
         if not factor > 0:
             raise ValueError(f"upsampling factor must be positive, got {factor}")
         w, h = max(1, round(self.width * factor)), max(1, round(self.height * factor))
-        T = self.transform * Affine.scale(self.width / w, self.height / h)
+        T = self.transform @ Affine.scale(self.width / w, self.height / h)
         return OrthoCamera(T, w, h, self.origin_xy, self.z_top)
