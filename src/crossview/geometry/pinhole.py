@@ -230,7 +230,8 @@ class Intrinsics:
                    d.get("k1", 0.0), d.get("k2", 0.0), d.get("p1", 0.0), d.get("p2", 0.0))
 
 
-@dataclass(frozen=True)
+# eq=False: the generated __eq__ would compare arrays and raise.
+@dataclass(frozen=True, eq=False)
 class PinholeCamera:
     intrinsics: Intrinsics
     pose: SE3  # cam_from_world

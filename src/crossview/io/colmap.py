@@ -25,7 +25,8 @@ from crossview.io.atomic import atomic_dir
 NO_POINT = -1  # crossview's "keypoint without a 3D point" (COLMAP uses 2^64 - 1)
 
 
-@dataclass(frozen=True)
+# eq=False: the generated __eq__ would compare arrays and raise.
+@dataclass(frozen=True, eq=False)
 class ColmapImage:
     image_id: int
     camera_id: int
@@ -47,7 +48,8 @@ class ColmapImage:
             object.__setattr__(self, "point3D_ids", ids)
 
 
-@dataclass(frozen=True)
+# eq=False: the generated __eq__ would compare arrays and raise.
+@dataclass(frozen=True, eq=False)
 class PointTracks:
     """3D points as arrays; `tracks[i]` is an (m, 2) int array of (image_id, keypoint index)."""
 

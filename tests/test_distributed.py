@@ -1,0 +1,119 @@
+"""A real `dask scheduler` and two `dask worker` processes on 127.0.0.1: the CLI's
+work goes through them, and a worker killed mid-job does not lose the job."""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import run_cli, write_rpc_tiff
+
+BIN = Path(sys.executable).parent
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    log = open(tmp_path / "dask.log", "w")
+    procs = [subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=log, stderr=log, start_new_session=True)]
+    for i in range(2):
+        procs.append(subprocess.Popen([str(BIN / "dask"), "worker", addr, "--nthreads", "1", "--nworkers", "1",
+                                       "--no-dashboard", "--name", f"w{i}", "--local-directory", str(tmp_path)],
+                                      stdout=log, stderr=log, start_new_session=True))
+    from dask.distributed import Client
+
+    client = None
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline:
+            try:
+                client = Client(addr, timeout="5s")
+                client.wait_for_workers(2, timeout=60)
+                break
+            except (OSError, TimeoutError):
+                time.sleep(0.5)
+        assert client is not None, (tmp_path / "dask.log").read_text()
+        yield addr, client, procs
+    finally:
+        if client is not None:
+            client.close()
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+        log.close()
+
+
+def test_cli_job_runs_on_the_cluster(tmp_path, cluster):
+    addr, client, _ = cluster
+    d = tmp_path / "ws" / "inputs" / "satellite"
+    d.mkdir(parents=True)
+    for i in range(4):
+        write_rpc_tiff(d / f"img_{i}.tif", size=128)
+    r = run_cli("check", tmp_path / "ws", "--json", "--scheduler", addr)
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout.strip().splitlines()[-1])
+    assert info["executor"]["workers"] == 2 and info["executor"]["scheduler"] == addr
+    assert [Path(s["path"]).name for s in info["satellite"]] == [f"img_{i}.tif" for i in range(4)]
+    keys = client.run_on_scheduler(lambda dask_scheduler: [str(t[0]) for t in dask_scheduler.transition_log])
+    assert any("inspect_satellite_image" in k for k in keys)
+
+
+def test_bad_input_raised_on_a_worker_is_still_exit_2(tmp_path, cluster):
+    addr, _, _ = cluster
+    d = tmp_path / "ws" / "inputs" / "satellite"
+    d.mkdir(parents=True)
+    write_rpc_tiff(d / "a.tif", size=64)
+    write_rpc_tiff(d / "b.tif", size=64, with_rpc=False)
+    r = run_cli("check", tmp_path / "ws", "--scheduler", addr)
+    assert r.returncode == 2 and "b.tif" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_killed_worker_does_not_lose_the_map(cluster):
+    from crossview.executor import Executor
+
+    addr, _, procs = cluster
+
+    def slow_square(x):
+        import time as _t
+
+        _t.sleep(0.5)
+        return x * x
+
+    with Executor(addr) as ex:
+        ex.client  # connect first so the kill lands mid-map
+        import threading
+
+        killer = threading.Timer(1.0, lambda: os.killpg(procs[1].pid, signal.SIGKILL))
+        killer.start()
+        try:
+            out = ex.map(slow_square, range(12), desc="squares")
+        finally:
+            killer.cancel()
+    assert out == [x * x for x in range(12)]
+
+
+def test_unreachable_scheduler_is_exit_2(tmp_path):
+    d = tmp_path / "ws" / "inputs" / "satellite"
+    d.mkdir(parents=True)
+    write_rpc_tiff(d / "a.tif", size=64)
+    write_rpc_tiff(d / "b.tif", size=64)
+    r = run_cli("check", tmp_path / "ws", "--scheduler", f"tcp://127.0.0.1:{_free_port()}")
+    assert r.returncode == 2 and "scheduler" in r.stderr
