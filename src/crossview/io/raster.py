@@ -163,8 +163,8 @@ def _compression(compress: str | None, dtype: np.dtype) -> dict:
     c = (compress or "none").upper()
     opts = {"COMPRESS": c}
     if c in ("DEFLATE", "LZW", "ZSTD"):
-        # Horizontal differencing (2) for integers, floating-point (3) for floats:
-        # DSMs shrink by about a third; both drivers accept the numeric values.
+        # Differencing before deflate/LZW/ZSTD is what makes smooth DSMs and imagery
+        # compress: 2 (horizontal) for integers, 3 (floating point) for floats.
         opts["PREDICTOR"] = "3" if np.issubdtype(dtype, np.floating) else "2"
     return opts
 
@@ -208,8 +208,10 @@ def _build_overviews(path: Path, resampling: str) -> None:
     from rasterio.enums import Resampling
 
     with rasterio.open(path, "r+") as dst:
+        # The COG driver's OVERVIEWS=AUTO rule, so both paths give the same pyramid:
+        # halve until a level fits in one block.
         factors, f = [], 2
-        while max(dst.width, dst.height) / f >= _BLOCK / 2:
+        while math.ceil(max(dst.width, dst.height) / (f // 2)) > _BLOCK:
             factors.append(f)
             f *= 2
         if factors:
@@ -278,11 +280,11 @@ def _read(path: Path, bands, window, *, boundless: bool) -> Raster:
                 data = src.read(idx, window=inside) if inside is not None else None
                 if boundless:
                     data = _paste(data, want, inside, len(picked), src.dtypes[0], src.nodata, isinstance(idx, int))
-                    transform = src.window_transform(want)
+                    transform = src.transform @ Affine.translation(want.col_off, want.row_off)
                 elif data is None:
                     raise ValueError(f"window {want} lies outside {path}")
                 else:
-                    transform = src.window_transform(inside)
+                    transform = src.transform @ Affine.translation(inside.col_off, inside.row_off)
             descs = [src.descriptions[b - 1] for b in picked]
             names = tuple(d or "" for d in descs) if any(descs) else None
             tags = {k: v for k, v in src.tags().items() if k not in _GDAL_OWNED_TAGS}
