@@ -66,9 +66,14 @@ def pushbroom_camera(off_nadir_deg, azimuth_deg, gsd, size=2000, yaw_deg=-8.0,
     v = SPEED * v / np.linalg.norm(v)
     dt_line = gsd / SPEED
     w = np.asarray(drift_rad_s)
+    rate = np.linalg.norm(w)
+    k = w / rate
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
 
     def axes(t):
-        rot = np.stack([rotation_from_axis_angle(w * ti) for ti in t])
+        # Rodrigues about the fixed drift axis, for every time at once
+        th = (rate * t)[:, None, None]
+        rot = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
         return np.einsum("nij,kj->nki", rot, R0)  # (n, 3 axes, 3)
 
     def project(lon, lat, h):

@@ -8,7 +8,7 @@ with real imagery. `fit_rpc` turns the physical model into an `RPCModel`:
 2. normalise ground and image coordinates to [-1, 1] on that grid;
 3. linearise ``r = Num(P, L, H) / Den(P, L, H)`` into ``Num - r * Den = 0``
    with the constant of ``Den`` fixed to 1: 39 unknowns per image coordinate;
-4. solve it by Tikhonov-regularised least squares and reweight each equation
+4. solve it by least squares, Tikhonov-regularised on the denominator, and reweight each equation
    by ``1 / Den`` (``1 / Den²`` in the normal equations) from the previous
    solution, so the residual minimised becomes the true image-space error
    rather than the error scaled by the denominator;
@@ -69,15 +69,18 @@ def _solve_ratio(T: np.ndarray, r: np.ndarray, reg: float, max_iter: int) -> tup
     n = T.shape[1]
     # Design for [num (20), den[1:] (19)]: num·T - r·den'·T' = r.
     A = np.concatenate([T.T, -r[:, None] * T[1:].T], axis=1)
-    # Dividing by sqrt(n) makes `reg` a weight relative to the mean squared
-    # residual, so its meaning does not change with the grid size.
-    ridge = np.sqrt(reg) * np.eye(A.shape[1])
+    # Only the denominator is damped: the rank defect is the common factor that
+    # numerator and denominator can share, and pulling Den towards 1 resolves it
+    # without shrinking the well-determined numerator (which would bias the fit).
+    # The rows below are the normal equations' (AᵀWA + reg·I) of Tao & Hu, solved
+    # as an augmented system because forming AᵀWA squares the condition number.
+    ridge = np.sqrt(reg) * np.eye(A.shape[1])[20:]
     w = np.ones(n)
     x = np.zeros(A.shape[1])
     for _ in range(max_iter):
-        Aw = A * (w / np.sqrt(n))[:, None]
-        bw = r * w / np.sqrt(n)
-        x_new = np.linalg.lstsq(np.vstack([Aw, ridge]), np.concatenate([bw, np.zeros(A.shape[1])]),
+        Aw = A * w[:, None]
+        bw = r * w
+        x_new = np.linalg.lstsq(np.vstack([Aw, ridge]), np.concatenate([bw, np.zeros(len(ridge))]),
                                 rcond=None)[0]
         den = 1.0 + x_new[20:] @ T[1:]
         if np.any(den <= 0):
@@ -98,8 +101,9 @@ def fit_rpc(project: Projector, lon_range: tuple[float, float], lat_range: tuple
     `project` takes and returns flat float arrays (degrees, metres above the
     ellipsoid, crossview pixels). `n_xy` x `n_xy` x `n_h` nodes are fitted (at
     least 4 heights, or the cubic height terms are unconstrained). `reg` is the
-    Tikhonov weight that keeps the 39-unknown systems solvable when the camera
-    is nearly affine and numerator and denominator share factors.
+    Tikhonov weight on the 19 free denominator coefficients that keeps the
+    39-unknown systems solvable when the camera is nearly affine and numerator
+    and denominator could share factors.
     """
     (lon0, lon1), (lat0, lat1), (h0, h1) = (tuple(map(float, r)) for r in (lon_range, lat_range, h_range))
     if not (lon1 > lon0 and lat1 > lat0 and h1 > h0):

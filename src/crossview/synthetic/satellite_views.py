@@ -98,7 +98,8 @@ def look_at_camera(target: np.ndarray, off_nadir_deg: float, sat_azimuth_deg: fl
     uv = f * Xc[:, :2] / Xc[:, 2:3]
     lo = uv.min(0) - margin_px
     hi = uv.max(0) + margin_px
-    w, hgt = (np.ceil(hi - lo)).astype(int)
+    # sizes in whole multispectral pixels, so the MS image covers the pan image exactly
+    w, hgt = (np.ceil((hi - lo) / MS_FACTOR) * MS_FACTOR).astype(int)
     K = Intrinsics(int(w), int(hgt), f, f, -lo[0], -lo[1])
     return PinholeCamera(K, pose)
 
@@ -133,31 +134,35 @@ def plan_views(n_views: int, rng: np.random.Generator, bounds: tuple[float, floa
     return views[:n_views]
 
 
-def render_view(view: SatelliteView, caster: RayCaster, albedo: AlbedoFn, rng: np.random.Generator
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """(pan uint16 (H, W), ms uint16 (4, H/4, W/4)) digital numbers."""
+def render_view_rows(view: SatelliteView, caster: RayCaster, albedo: AlbedoFn, rng: np.random.Generator,
+                     r0: int, r1: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows [r0, r1) of the view: (pan uint16 (r1-r0, W), ms uint16 (4, (r1-r0)/4, W/4)).
+
+    r0 and r1 are multiples of MS_FACTOR; a margin of rows is rendered around the
+    block so the MTF blur is the same as in one piece.
+    """
     K = view.camera.intrinsics
-    H, W = K.height, K.width
-    Hm, Wm = H // MS_FACTOR, W // MS_FACTOR
-    H4, W4 = Hm * MS_FACTOR, Wm * MS_FACTOR
-    cols, rows = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    W = K.width
+    Wm = W // MS_FACTOR
+    m = 3
+    a, b = max(0, r0 - m), min(K.height, r1 + m)
+    cols, rows = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(a, b, dtype=np.float64))
     px = np.stack([cols.ravel(), rows.ravel()], axis=1)
     dirs = view.camera.ray_directions(px)
     C = view.camera.center
     # start the rays just above the scene: Embree works in float32
     t0 = (C[2] - (caster.zmax + 5.0)) / -dirs[:, 2]
-    origins = C + dirs * t0[:, None]
-    hits = caster.cast(origins, dirs)
+    hits = caster.cast(C + dirs * t0[:, None], dirs)
     light = Lighting(sun_direction(view.sun_elevation_deg, view.sun_azimuth_deg), 1.0, 0.22)
-    rad = shade(caster, hits, albedo, light, 4).reshape(H, W, 4)
+    rad = shade(caster, hits, albedo, light, 4).reshape(b - a, W, 4)
     rad = rad * view.gain + view.haze
     from scipy.ndimage import gaussian_filter
 
-    rad = gaussian_filter(rad, sigma=(0.45, 0.45, 0))              # optics + detector MTF
-    pan = rad @ PAN_WEIGHTS / PAN_WEIGHTS.sum() * 1.6
-    pan = pan * DN_PER_UNIT
+    rad = gaussian_filter(rad, sigma=(0.45, 0.45, 0), mode="nearest")[r0 - a:r0 - a + (r1 - r0)]
+    pan = rad @ PAN_WEIGHTS / PAN_WEIGHTS.sum() * 1.6 * DN_PER_UNIT
     pan = pan + rng.normal(0, 1, pan.shape) * np.sqrt(4.0 + 0.3 * np.maximum(pan, 0))
-    ms = rad[:H4, :W4].reshape(Hm, MS_FACTOR, Wm, MS_FACTOR, 4).mean(axis=(1, 3)) * DN_PER_UNIT
+    hm = (r1 - r0) // MS_FACTOR
+    ms = rad[:, :Wm * MS_FACTOR].reshape(hm, MS_FACTOR, Wm, MS_FACTOR, 4).mean(axis=(1, 3)) * DN_PER_UNIT
     ms = ms + rng.normal(0, 1, ms.shape) * np.sqrt(2.0 + 0.2 * np.maximum(ms, 0))
     pan16 = np.clip(np.round(pan), 0, 2047).astype(np.uint16)
     ms16 = np.clip(np.round(ms), 0, 2047).astype(np.uint16).transpose(2, 0, 1)

@@ -1,0 +1,207 @@
+"""`crossview synth WS --scene S --seed N`: write a complete workspace (inputs +
+truth) of the synthetic city. Deterministic: the same scene and seed give the same
+files. Satellite images, the truth DSM and the video frames are rendered in blocks
+as executor tasks; every worker rebuilds the world from (scene, seed)."""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from crossview import __version__
+from crossview.errors import InputError
+from crossview.executor import Executor
+from crossview.synthetic.ground_video import Exposure, VideoSpec, pixel_rays, render_frame, to_bgr8, vignetting
+from crossview.synthetic.render import Lighting, sun_direction
+from crossview.synthetic.satellite_views import MS_FACTOR, SatelliteView, plan_views, render_view_rows
+from crossview.synthetic.world import SITE_LAT, SITE_LON, get_world
+from crossview.workspace import Workspace
+
+log = logging.getLogger("crossview.synth")
+
+SAT_BLOCK_ROWS = 256            # a multiple of MS_FACTOR
+FRAMES_PER_TASK = 40
+DSM_GSD = 0.5
+
+
+@dataclass(frozen=True)
+class SceneSize:
+    views: int
+    drive_m: float
+    video: VideoSpec
+
+
+SIZES = {
+    "small": SceneSize(4, 260.0, VideoSpec(480, 300)),
+    "medium": SceneSize(8, 1000.0, VideoSpec(640, 400)),
+    "large": SceneSize(12, 2500.0, VideoSpec(640, 400)),
+}
+
+
+def _seed(seed: int, purpose: str, *idx: int) -> np.random.Generator:
+    from crossview.synthetic.scene import CitySpec
+
+    return np.random.default_rng(CitySpec.seed_for(seed, purpose, *idx))
+
+
+@lru_cache(maxsize=2)
+def get_views(scene: str, seed: int) -> tuple[SatelliteView, ...]:
+    w = get_world(scene, seed)
+    return tuple(plan_views(SIZES[scene].views, _seed(seed, "views"), w.bounds, (SITE_LON, SITE_LAT)))
+
+
+# -- executor tasks (module level so Dask can pickle them by reference) ---------------
+
+def _sat_block(task: tuple[str, int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    scene, seed, vi, r0, r1 = task
+    w = get_world(scene, seed)
+    view = get_views(scene, seed)[vi]
+    return render_view_rows(view, w.caster, w.albedo, _seed(seed, "sat-noise", vi, r0), r0, r1)
+
+
+def _dsm_block(task: tuple[str, int, np.ndarray, np.ndarray]) -> np.ndarray:
+    scene, seed, xs, ys = task
+    w = get_world(scene, seed)
+    X, Y = np.meshgrid(xs, ys)
+    return w.caster.heights_from_above(X, Y)
+
+
+def _frame_block(task) -> list[np.ndarray]:
+    scene, seed, indices, poses, gains = task
+    w = get_world(scene, seed)
+    spec = SIZES[scene].video
+    K = spec.intrinsics()
+    rays = _rays(scene)
+    vig = vignetting(K)
+    light = _video_light(scene, seed)
+    out = []
+    for i, pose, g in zip(indices, poses, gains):
+        rad = render_frame(w.caster, w.albedo, light, rays, pose, K)
+        out.append(to_bgr8(rad, g, _seed(seed, "frame-noise", int(i)), vig))
+    return out
+
+
+@lru_cache(maxsize=2)
+def _rays(scene: str) -> np.ndarray:
+    return pixel_rays(SIZES[scene].video.intrinsics())
+
+
+def _video_light(scene: str, seed: int) -> Lighting:
+    rng = _seed(seed, "video-sun")
+    return Lighting(sun_direction(float(rng.uniform(35, 60)), float(rng.uniform(120, 240))), 1.0, 0.3)
+
+
+# -- the generator -------------------------------------------------------------------
+
+def main(args) -> int:
+    from crossview.config import ExecutorConfig
+
+    with Executor(getattr(args, "scheduler", None), ExecutorConfig()) as ex:
+        out = generate(Path(args.workspace), args.scene, args.seed, ex)
+    print(json.dumps(out))
+    return 0
+
+
+def generate(root: Path, scene: str, seed: int, executor: Executor) -> dict:
+    ws = Workspace(root)
+    marker = ws.truth("synth.json")
+    want = {"scene": scene, "seed": seed, "crossview_version": __version__}
+    if marker.exists():
+        got = json.loads(marker.read_text())
+        if {k: got.get(k) for k in want} == want:
+            log.info("synthetic %s/%d already in %s", scene, seed, ws.root)
+            return got
+    if ws.satellite_images() or ws.ground_videos() or ws.ground_frames():
+        raise InputError("folder already holds inputs of another world; use an empty folder", ws.root)
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    w = get_world(scene, seed)
+    timings["city_s"] = time.perf_counter() - t0
+    from crossview.synthetic import truth as truth_io
+
+    t = time.perf_counter()
+    views = get_views(scene, seed)
+    sat = truth_io.write_satellite_inputs(ws, w, views, _render_full_views(executor, scene, seed, views))
+    timings["satellite_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    dsm_info = truth_io.write_truth_dsm(ws, w, _truth_dsm(executor, scene, seed, w), DSM_GSD)
+    truth_io.write_truth_scene(ws, w, views)
+    timings["truth_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    video = _write_video(ws, executor, scene, seed, w)
+    timings["video_s"] = time.perf_counter() - t
+    truth_io.write_config(ws, scene)
+    # the marker holds no timings: the same scene and seed must give identical files
+    summary = {**want, "views": sat, "dsm": dsm_info, "video": video}
+    from crossview.io.atomic import write_json
+
+    write_json(marker, summary)
+    timings["wall_s"] = time.perf_counter() - t0
+    log.info("synthetic %s/%d written to %s in %.1f s (%s)", scene, seed, ws.root, timings["wall_s"],
+             ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
+    return {**summary, "timings_s": {k: round(v, 2) for k, v in timings.items()}}
+
+
+def _render_full_views(executor: Executor, scene: str, seed: int, views):
+    """Yields (view index, pan, ms) with each view assembled from its row blocks."""
+    for vi, v in enumerate(views):
+        H = v.height
+        blocks = [(scene, seed, vi, r0, min(H, r0 + SAT_BLOCK_ROWS)) for r0 in range(0, H, SAT_BLOCK_ROWS)]
+        parts = executor.map(_sat_block, blocks, desc=f"satellite {v.name}", unit="block")
+        pan = np.concatenate([p for p, _ in parts], axis=0)
+        ms = np.concatenate([m for _, m in parts], axis=1)
+        yield vi, pan, ms
+
+
+def _truth_dsm(executor: Executor, scene: str, seed: int, w) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    xmin, ymin, xmax, ymax = w.city.extent
+    xs = np.arange(np.floor(xmin / DSM_GSD) * DSM_GSD + DSM_GSD / 2, xmax, DSM_GSD)
+    ys = np.arange(np.ceil(ymax / DSM_GSD) * DSM_GSD - DSM_GSD / 2, ymin, -DSM_GSD)
+    step = 256
+    blocks = [(scene, seed, xs, ys[r:r + step]) for r in range(0, len(ys), step)]
+    rows = executor.map(_dsm_block, blocks, desc="truth DSM", unit="block")
+    return xs, ys, np.concatenate(rows, axis=0)
+
+
+def _write_video(ws: Workspace, executor: Executor, scene: str, seed: int, w) -> dict:
+    from crossview.io.video import write_video
+    from crossview.synthetic import truth as truth_io
+    from crossview.synthetic.city import street_graph_path
+    from crossview.synthetic.drive import drive_along
+
+    size = SIZES[scene]
+    rng = _seed(seed, "drive")
+    centerline = street_graph_path(w.city, size.drive_m, rng)
+    drive = drive_along(centerline, w.city.terrain_height, rng, fps=size.video.fps)
+    gains = _exposure_gains(w, scene, seed, drive)
+    n = len(drive.poses)
+    chunks = [(scene, seed, list(range(s, min(n, s + FRAMES_PER_TASK))), drive.poses[s:s + FRAMES_PER_TASK],
+               gains[s:s + FRAMES_PER_TASK]) for s in range(0, n, FRAMES_PER_TASK)]
+    batch = max(2, 2 * executor.cfg.n_workers)
+
+    def frames():
+        for b in range(0, len(chunks), batch):
+            for block in executor.map(_frame_block, chunks[b:b + batch], desc=f"video {b}/{len(chunks)}",
+                                      unit="chunk"):
+                yield from block
+
+    video_path = ws.ground_inputs / "video.mp4"
+    write_video(video_path, frames(), fps=size.video.fps)
+    truth_io.write_drive_truth(ws, w, drive, size.video.intrinsics(), _seed(seed, "gps"))
+    return {"frames": n, "length_m": round(drive.length_m, 1), "size": [size.video.width, size.video.height],
+            "fps": size.video.fps}
+
+
+def _exposure_gains(w, scene: str, seed: int, drive) -> np.ndarray:
+    """Auto-exposure needs the brightness history, so it runs first, on a 1/8-size preview."""
+    spec = SIZES[scene].video
+    K = spec.intrinsics().scaled(1 / 8)
+    rays = pixel_rays(K)
+    light = _video_light(scene, seed)
+    expo = Exposure(_seed(seed, "exposure"))
+    return np.array([expo(render_frame(w.caster, w.albedo, light, rays, p, K)) for p in drive.poses])
