@@ -27,13 +27,13 @@ def enu_basis(lon, lat):
     return e, n, u
 
 
-def satellite_view(off_nadir_deg, azimuth_deg, yaw_deg):
+def satellite_view(off_nadir_deg, azimuth_deg, yaw_deg, alt=ALT):
     """Satellite centre and camera axes (rows: x = columns, y = rows, z = optical axis)
-    looking at the scene centre from ALT metres up, `off_nadir_deg` away from the vertical."""
+    looking at the scene centre from `alt` metres up, `off_nadir_deg` away from the vertical."""
     e, n, u = enu_basis(LON0, LAT0)
     X0 = ecef(LON0, LAT0, H0)
     z_, a_ = np.radians(off_nadir_deg), np.radians(azimuth_deg)
-    slant = ALT / np.cos(z_)
+    slant = alt / np.cos(z_)
     C = X0 + slant * (np.sin(z_) * np.sin(a_) * e + np.sin(z_) * np.cos(a_) * n + np.cos(z_) * u)
     zc = (X0 - C) / np.linalg.norm(X0 - C)
     east = e - (e @ zc) * zc
@@ -43,8 +43,8 @@ def satellite_view(off_nadir_deg, azimuth_deg, yaw_deg):
     return C, np.stack([xc, yc, zc]), slant
 
 
-def frame_camera(off_nadir_deg, azimuth_deg, gsd, size=2000, yaw_deg=12.0):
-    C, R, slant = satellite_view(off_nadir_deg, azimuth_deg, yaw_deg)
+def frame_camera(off_nadir_deg, azimuth_deg, gsd, size=2000, yaw_deg=12.0, alt=ALT):
+    C, R, slant = satellite_view(off_nadir_deg, azimuth_deg, yaw_deg, alt)
     f = slant / gsd
     c0 = (size - 1) / 2
 
@@ -118,6 +118,20 @@ def test_pushbroom_camera_fits_below_a_hundredth_of_a_pixel(off_nadir, azimuth, 
     fit = fit_rpc(cam, *volume())
     assert fit.max_px < 0.01, fit
     assert 1100 < 2 * fit.model.line_scale < 2600
+
+
+def test_the_denominator_carries_a_close_perspective_camera():
+    """From 2 km the perspective is far from polynomial: the rational part must do the work."""
+    from crossview.geometry.rpc import _terms
+
+    cam = frame_camera(25.0, 60.0, 0.05, alt=2e3)
+    lon, lat, h = _grid(*volume(), 21, 9, staggered=False)
+    col, row = cam(lon, lat, h)
+    A = _terms(*((a - a.mean()) / np.ptp(a) for a in (lon, lat, h))).T
+    poly_px = max(np.max(np.abs(A @ np.linalg.lstsq(A, y, rcond=None)[0] - y)) for y in (col, row))
+    assert poly_px > 1.0
+    fit = fit_rpc(cam, *volume())
+    assert fit.max_px < 0.01, fit
 
 
 def test_check_grid_is_denser_and_shares_no_node_with_the_fitting_grid():

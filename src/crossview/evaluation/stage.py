@@ -1,0 +1,245 @@
+"""`crossview evaluate WS`: every metric whose stage output and truth both exist,
+into WS/evaluation/metrics.json (DESIGN.md's names, SI units) and report.html.
+
+A metric whose inputs are absent is absent; nothing is filled in.
+"""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from crossview.config import Config
+from crossview.io.atomic import write_json
+from crossview.workspace import Workspace
+
+log = logging.getLogger("crossview.evaluate")
+
+STAGE_GROUPS = {"satellite": "satellite", "ground": "ground", "register": "registration", "mesh": "mesh",
+                "texture": "texture"}
+
+
+def _dsm_on_truth_grid(path: Path, truth):
+    from crossview.evaluation.metrics import resample_to_grid
+    from crossview.io.raster import read_raster
+
+    est = read_raster(path, bands=1)
+    data = est.data.astype(np.float64)
+    if est.nodata is not None and np.isfinite(est.nodata):
+        data[data == est.nodata] = np.nan
+    if est.transform == truth.transform and est.shape == truth.shape:
+        return data
+    return resample_to_grid(data, est.transform, truth.transform, truth.shape, np.nan)
+
+
+def _truth_dsm(ws: Workspace):
+    from crossview.io.raster import read_raster
+
+    p = ws.truth("dsm.tif")
+    if not p.exists():
+        return None
+    r = read_raster(p, bands=1)
+    return r
+
+
+def evaluate_satellite(ws: Workspace, truth) -> dict:
+    from crossview.evaluation.metrics import dsm_errors
+
+    out: dict = {}
+    if truth is None or not ws.satellite("dsm.tif").exists():
+        return out
+    ref = truth.data.astype(np.float64)
+    e = dsm_errors(_dsm_on_truth_grid(ws.satellite("dsm.tif"), truth), ref)
+    out.update(dsm_rmse_m=e.rmse_m, dsm_median_abs_m=e.median_abs_m, dsm_nmad_m=e.nmad_m,
+               completeness=e.completeness)
+    median = ws.satellite("dsm_median.tif")
+    if median.exists():
+        out["median_fusion_rmse_m"] = dsm_errors(_dsm_on_truth_grid(median, truth), ref).rmse_m
+    pair_rmse = [dsm_errors(_dsm_on_truth_grid(p, truth), ref).rmse_m
+                 for p in sorted(ws.stage_dir("satellite").glob("pair_*/dsm.tif"))]
+    if pair_rmse:
+        out["best_pair_rmse_m"] = float(np.nanmin(pair_rmse))
+    return out
+
+
+def _associate(t_est: np.ndarray, t_ref: np.ndarray, tol: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs of equal timestamps (within tol)."""
+    j = np.clip(np.searchsorted(t_ref, t_est), 1, len(t_ref) - 1)
+    j = np.where(np.abs(t_ref[j - 1] - t_est) < np.abs(t_ref[j] - t_est), j - 1, j)
+    ok = np.abs(t_ref[j] - t_est) <= tol
+    return np.flatnonzero(ok), j[ok]
+
+
+def evaluate_ground(ws: Workspace) -> dict:
+    from crossview.evaluation.metrics import ate
+    from crossview.geometry.pinhole import Intrinsics
+    from crossview.io.trajectory import read_tum
+
+    out: dict = {}
+    if not ws.truth("trajectory.tum").exists():
+        return out
+    t_ref, P_ref = read_tum(ws.truth("trajectory.tum"))
+    c_ref = np.array([p.t for p in P_ref])
+    out["frames"] = len(t_ref)
+    out["path_length_m"] = float(np.linalg.norm(np.diff(c_ref, axis=0), axis=1).sum())
+    if not ws.ground("trajectory.tum").exists():
+        return out
+    t_est, P_est = read_tum(ws.ground("trajectory.tum"))
+    i, j = _associate(t_est, t_ref)
+    out["frames_registered"] = int(len(i))
+    if len(i) >= 3:
+        c_est = np.array([P_est[k].t for k in i])
+        a = ate(c_est, c_ref[j], align="sim3")
+        out["ate_rmse_m"] = a["rmse_m"]
+        if out["path_length_m"] > 0:
+            out["ate_pct"] = 100.0 * a["rmse_m"] / out["path_length_m"]
+    if ws.ground("intrinsics.json").exists() and ws.truth("intrinsics.json").exists():
+        est = Intrinsics.from_dict(json.loads(ws.ground("intrinsics.json").read_text()))
+        ref = Intrinsics.from_dict(json.loads(ws.truth("intrinsics.json").read_text()))
+        s = ref.width / est.width
+        out["focal_rel_err"] = abs(est.fx * s - ref.fx) / ref.fx
+        out["k1_abs_err"] = abs(est.k1 - ref.k1)
+    rep = ws.report_path("ground")
+    if rep.exists():
+        wall = json.loads(rep.read_text()).get("wall_time_s", 0)
+        if wall:
+            out["fps"] = out.get("frames_registered", 0) / wall
+    return out
+
+
+def evaluate_registration(ws: Workspace) -> dict:
+    """Camera centres of the registered trajectory (UTM) against the truth, no alignment."""
+    from crossview.geometry.geodesy import LocalFrame
+    from crossview.io.trajectory import read_tum
+
+    out: dict = {}
+    if not (ws.truth("trajectory.tum").exists() and ws.truth("frame.json").exists()):
+        return out
+    frame = LocalFrame.load(ws.truth("frame.json"))
+    t_ref, P_ref = read_tum(ws.truth("trajectory.tum"))
+    c_ref = frame.local_to_utm(np.array([p.t for p in P_ref]))
+    for key, name in (("rmse_m", "trajectory_utm.tum"), ("icp_rmse_m", "trajectory_utm_icp.tum")):
+        p = ws.registration(name)
+        if p.exists():
+            t_est, P_est = read_tum(p)
+            i, j = _associate(t_est, t_ref)
+            if len(i):
+                d = np.linalg.norm(np.array([P_est[k].t for k in i]) - c_ref[j], axis=1)
+                out[key] = float(np.sqrt(np.mean(d ** 2)))
+    rep = ws.report_path("register")
+    if rep.exists():
+        counts = json.loads(rep.read_text()).get("counts", {})
+        for k in ("segments_matched", "segments_total", "segments_correct"):
+            if k in counts:
+                out[k] = counts[k]
+    return out
+
+
+def evaluate_combined(ws: Workspace, truth) -> dict:
+    """Seed Table 3: the fused cloud's DSM against the satellite-only DSM, on the truth grid,
+    over the cells both cover."""
+    from crossview.evaluation.metrics import dsm_errors
+    from crossview.io.pointcloud import read_las
+
+    fused = ws.registration("fused.las")
+    if truth is None or not fused.exists() or not ws.satellite("dsm.tif").exists():
+        return {}
+    cloud = read_las(fused)
+    combined = highest_per_cell(cloud.xyz, truth.transform, truth.shape)
+    sat = _dsm_on_truth_grid(ws.satellite("dsm.tif"), truth)
+    both = np.isfinite(combined) & np.isfinite(sat)
+    ref = truth.data.astype(np.float64)
+    return {"dsm_rmse_m": dsm_errors(combined, ref, mask=both).rmse_m,
+            "satellite_dsm_rmse_m": dsm_errors(sat, ref, mask=both).rmse_m}
+
+
+def highest_per_cell(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray:
+    """Rasterise a cloud (map coordinates) to its highest point per cell: a first-return DSM."""
+    inv = ~transform
+    col, row = inv * (xyz[:, 0], xyz[:, 1])
+    col, row = np.floor(col).astype(np.int64), np.floor(row).astype(np.int64)
+    ok = (col >= 0) & (row >= 0) & (col < shape[1]) & (row < shape[0])
+    out = np.full(shape[0] * shape[1], -np.inf)
+    np.maximum.at(out, row[ok] * shape[1] + col[ok], xyz[ok, 2])
+    out[~np.isfinite(out)] = np.nan
+    return out.reshape(shape)
+
+
+def evaluate_mesh(ws: Workspace, cfg: Config) -> dict:
+    from crossview.evaluation.metrics import mesh_accuracy
+    from crossview.geometry.geodesy import LocalFrame
+    from crossview.io.mesh import read_mesh
+
+    if not (ws.mesh("mesh.ply").exists() and ws.truth("mesh.ply").exists() and ws.truth("frame.json").exists()):
+        return {}
+    tau = cfg.evaluation.mesh_tau_m
+    truth_frame = LocalFrame.load(ws.truth("frame.json"))
+    ref = read_mesh(ws.truth("mesh.ply"))
+    out: dict = {"tau_m": tau}
+    for key, name in (("", "mesh.ply"), ("poisson_", "poisson.ply")):
+        p = ws.mesh(name)
+        if not p.exists():
+            continue
+        est = read_mesh(p)
+        v = est.vertices
+        if ws.mesh("offset.json").exists():
+            v = truth_frame.utm_to_local(LocalFrame.load(ws.mesh("offset.json")).local_to_utm(v))
+        prf = mesh_accuracy(v, est.faces, ref.vertices, ref.faces, tau)
+        if key:
+            out["poisson_fscore"] = prf.fscore
+        else:
+            out.update(fscore=prf.fscore, precision=prf.precision, recall=prf.recall)
+    return out
+
+
+def _timings(ws: Workspace) -> tuple[dict, dict]:
+    t, m = {}, {}
+    for stage in ("satellite", "ground", "register", "mesh", "texture"):
+        p = ws.report_path(stage)
+        if p.exists():
+            rep = json.loads(p.read_text())
+            t[stage] = rep.get("wall_time_s")
+            m[stage] = rep.get("peak_rss_mb")
+    return t, m
+
+
+def evaluate_workspace(ws: Workspace, cfg: Config, only: tuple[str, ...] | None = None) -> dict:
+    """The nested metrics object; `only` restricts to some stages (the bench)."""
+    want = lambda s: only is None or s in only  # noqa: E731
+    truth = _truth_dsm(ws)
+    metrics: dict = {}
+    parts = (("satellite", lambda: evaluate_satellite(ws, truth)), ("ground", lambda: evaluate_ground(ws)),
+             ("register", lambda: evaluate_registration(ws)), ("mesh", lambda: evaluate_mesh(ws, cfg)))
+    for stage, fn in parts:
+        if want(stage):
+            vals = fn()
+            if vals:
+                metrics[STAGE_GROUPS[stage]] = vals
+    if want("register"):
+        comb = evaluate_combined(ws, truth)
+        if comb:
+            metrics["combined"] = comb
+    t, m = _timings(ws)
+    if t:
+        metrics["timings_s"] = {k: v for k, v in t.items() if want(k)}
+        metrics["peak_rss_mb"] = {k: v for k, v in m.items() if want(k)}
+    return metrics
+
+
+def run(ctx) -> None:
+    ws, cfg = ctx.ws, ctx.cfg
+    if not ws.truth_dir.is_dir():
+        from crossview.errors import InputError
+
+        raise InputError("no truth folder: evaluation needs reference data (dsm.tif, trajectory.tum, mesh.ply, ...)",
+                         ws.truth_dir)
+    with ctx.report.phase("metrics"):
+        metrics = evaluate_workspace(ws, cfg)
+    with ctx.report.phase("report"):
+        from crossview.evaluation.report import write_report
+
+        write_report(ws, metrics)
+    write_json(ws.evaluation("metrics.json"), metrics)
+    ctx.report.counts["metric_groups"] = len(metrics)

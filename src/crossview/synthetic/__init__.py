@@ -1,0 +1,1 @@
+"""The synthetic test world: a procedural city, its materials, and its renderings."""
