@@ -158,7 +158,7 @@ def evaluate_combined(ws: Workspace, truth) -> dict:
 def highest_per_cell(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray:
     """Rasterise a cloud (map coordinates) to its highest point per cell: a first-return DSM."""
     inv = ~transform
-    col, row = inv * (xyz[:, 0], xyz[:, 1])
+    col, row = inv @ (xyz[:, 0], xyz[:, 1])
     col, row = np.floor(col).astype(np.int64), np.floor(row).astype(np.int64)
     ok = (col >= 0) & (row >= 0) & (col < shape[1]) & (row < shape[0])
     out = np.full(shape[0] * shape[1], -np.inf)

@@ -1,0 +1,98 @@
+"""`crossview evaluate` on hand-made workspaces with known answers."""
+import json
+
+import numpy as np
+import pytest
+from affine import Affine
+
+from crossview.geometry.geodesy import LocalFrame
+from crossview.geometry.transforms import SE3, Sim3, rotation_from_axis_angle
+from crossview.io.pointcloud import PointCloud, write_las
+from crossview.io.raster import Raster, write_raster
+from crossview.io.trajectory import write_tum
+
+from conftest import run_cli
+
+FRAME = LocalFrame(32617, (330000.0, 4428000.0, 190.0))
+T = Affine(0.5, 0, 330000.0 - 50, 0, -0.5, 4428000.0 + 50)
+
+
+def _truth_dsm(ws):
+    yy, xx = np.mgrid[0:200, 0:200]
+    z = 190 + 3 * np.sin(xx / 17) + 2 * np.cos(yy / 23)
+    z[60:120, 60:120] += 15
+    write_raster(ws / "truth" / "dsm.tif", Raster(z.astype(np.float32), T, "EPSG:32617", float("nan")))
+    FRAME.save(ws / "truth" / "frame.json")
+    return z
+
+
+def test_dsm_metrics_known_answer(tmp_path):
+    z = _truth_dsm(tmp_path)
+    est = (z + 1.0).astype(np.float32)
+    est[:, :100] = np.nan                       # half the area without evidence
+    write_raster(tmp_path / "satellite" / "dsm.tif", Raster(est, T, "EPSG:32617", float("nan")))
+    r = run_cli("evaluate", tmp_path)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "evaluation" / "metrics.json").read_text())
+    assert m["satellite"]["dsm_rmse_m"] == pytest.approx(1.0, abs=1e-4)
+    assert m["satellite"]["dsm_median_abs_m"] == pytest.approx(1.0, abs=1e-4)
+    assert m["satellite"]["dsm_nmad_m"] == pytest.approx(0.0, abs=1e-4)
+    assert m["satellite"]["completeness"] == pytest.approx(0.5, abs=1e-6)
+    page = (tmp_path / "evaluation" / "report.html").read_text()
+    assert "data:image/png;base64," in page and 'src="http' not in page
+    assert (tmp_path / "evaluation" / "figures" / "dsm_errors.png").exists()
+
+
+def test_dsm_on_another_grid_is_resampled(tmp_path):
+    z = _truth_dsm(tmp_path)
+    # a coarser 1 m DSM of a flat-topped world: compare on the truth grid
+    T2 = Affine(1.0, 0, 330000.0 - 50, 0, -1.0, 4428000.0 + 50)
+    est = np.full((100, 100), 200.0, np.float32)
+    write_raster(tmp_path / "satellite" / "dsm.tif", Raster(est, T2, "EPSG:32617", float("nan")))
+    run_cli("evaluate", tmp_path)
+    m = json.loads((tmp_path / "evaluation" / "metrics.json").read_text())
+    ref_err = np.sqrt(np.mean((200.0 - z[1:-1, 1:-1]) ** 2))
+    assert m["satellite"]["dsm_rmse_m"] == pytest.approx(ref_err, rel=0.02)
+
+
+def test_trajectory_under_known_sim3_has_zero_ate(tmp_path):
+    (tmp_path / "truth").mkdir()
+    FRAME.save(tmp_path / "truth" / "frame.json")
+    t = np.arange(100) / 30.0
+    centers = np.stack([np.linspace(0, 60, 100), 5 * np.sin(np.linspace(0, 3, 100)), np.full(100, 2.0)], axis=1)
+    poses = [SE3(rotation_from_axis_angle([0, 0, 0.01 * i]), c) for i, c in enumerate(centers)]  # world_from_cam
+    write_tum(tmp_path / "truth" / "trajectory.tum", t, poses)
+    S = Sim3(rotation_from_axis_angle([0.1, -0.2, 1.3]), [100.0, -40.0, 3.0], 0.37)
+    est = [SE3(S.R @ p.R, S.apply(p.t[None])[0]) for p in poses]
+    write_tum(tmp_path / "ground" / "trajectory.tum", t[5:], est[5:])
+    # the registered trajectory in UTM, 0.3 m off in x
+    utm = [SE3(p.R, FRAME.local_to_utm(p.t[None])[0] + [0.3, 0, 0]) for p in poses]
+    write_tum(tmp_path / "registration" / "trajectory_utm.tum", t, utm)
+    r = run_cli("evaluate", tmp_path)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "evaluation" / "metrics.json").read_text())
+    assert m["ground"]["ate_rmse_m"] < 1e-6
+    assert m["ground"]["frames"] == 100 and m["ground"]["frames_registered"] == 95
+    assert m["ground"]["path_length_m"] == pytest.approx(np.linalg.norm(np.diff(centers, axis=0), axis=1).sum())
+    assert m["registration"]["rmse_m"] == pytest.approx(0.3, abs=1e-6)
+
+
+def test_combined_dsm_beats_satellite_where_ground_points_are_exact(tmp_path):
+    z = _truth_dsm(tmp_path)
+    sat = z + np.random.default_rng(0).normal(0, 1.0, z.shape)
+    write_raster(tmp_path / "satellite" / "dsm.tif", Raster(sat.astype(np.float32), T, "EPSG:32617", float("nan")))
+    rows, cols = np.mgrid[0:200, 0:200]
+    x, y = T @ (cols.ravel() + 0.5, rows.ravel() + 0.5)
+    zz = np.where(cols.ravel() < 100, z.ravel(), sat.ravel())    # exact ground-view points in the west half
+    write_las(tmp_path / "registration" / "fused.las", PointCloud(np.c_[x, y, zz]))
+    run_cli("evaluate", tmp_path)
+    m = json.loads((tmp_path / "evaluation" / "metrics.json").read_text())
+    c = m["combined"]
+    assert c["satellite_dsm_rmse_m"] == pytest.approx(1.0, rel=0.05)
+    assert c["dsm_rmse_m"] == pytest.approx(np.sqrt(0.5), rel=0.06)
+    assert "Seed Table 3" in (tmp_path / "evaluation" / "report.html").read_text()
+
+
+def test_evaluate_without_truth_is_exit_2(tmp_path):
+    r = run_cli("evaluate", tmp_path)
+    assert r.returncode == 2 and "truth" in r.stderr
