@@ -168,16 +168,23 @@ def _truth_dsm(executor: Executor, scene: str, seed: int, w) -> tuple[np.ndarray
     return xs, ys, np.concatenate(rows, axis=0)
 
 
-def _write_video(ws: Workspace, executor: Executor, scene: str, seed: int, w) -> dict:
-    from crossview.io.video import write_video
-    from crossview.synthetic import truth as truth_io
+@lru_cache(maxsize=2)
+def get_drive(scene: str, seed: int):
     from crossview.synthetic.city import street_graph_path
     from crossview.synthetic.drive import drive_along
 
-    size = SIZES[scene]
+    w = get_world(scene, seed)
     rng = _seed(seed, "drive")
-    centerline = street_graph_path(w.city, size.drive_m, rng)
-    drive = drive_along(centerline, w.city.terrain_height, rng, fps=size.video.fps)
+    centerline = street_graph_path(w.city, SIZES[scene].drive_m, rng)
+    return drive_along(centerline, w.city.terrain_height, rng, fps=SIZES[scene].video.fps)
+
+
+def _write_video(ws: Workspace, executor: Executor, scene: str, seed: int, w) -> dict:
+    from crossview.io.video import write_video
+    from crossview.synthetic import truth as truth_io
+
+    size = SIZES[scene]
+    drive = get_drive(scene, seed)
     gains = _exposure_gains(w, scene, seed, drive)
     n = len(drive.poses)
     chunks = [(scene, seed, list(range(s, min(n, s + FRAMES_PER_TASK))), drive.poses[s:s + FRAMES_PER_TASK],
