@@ -359,3 +359,41 @@ def test_distance_to_surface_matches_brute_force_on_mixed_tessellation():
         brute[i:i + 100] = d.reshape(-1, len(tri)).min(axis=1)
     np.testing.assert_allclose(ours, brute, atol=1e-12)
     assert np.isinf(distance_to_surface(q[:3], np.empty((0, 3)), np.empty((0, 3), int))).all()
+
+
+def _brute_distance(q, tri):
+    from trimesh.triangles import closest_point
+
+    out = np.empty(len(q))
+    for i in range(0, len(q), 50):
+        qq = np.repeat(q[i:i + 50], len(tri), axis=0)
+        d = np.linalg.norm(closest_point(np.tile(tri, (len(q[i:i + 50]), 1, 1)), qq) - qq, axis=1)
+        out[i:i + 50] = d.reshape(-1, len(tri)).min(axis=1)
+    return out
+
+
+def test_distance_is_exact_on_a_triangle_soup_near_and_far(monkeypatch):
+    """Random triangles of very different sizes, slivers and degenerate ones; points
+    on, near and far from them. Far points need large BVH radii: a tiny frontier
+    budget forces the batch-halving path as well."""
+    import crossview.evaluation.metrics as M
+
+    rng = np.random.default_rng(7)
+    n = 600
+    base = rng.uniform(-10, 10, (n, 1, 3))
+    size = np.exp(rng.uniform(np.log(0.01), np.log(8.0), (n, 1, 1)))
+    tri = base + size * rng.normal(size=(n, 3, 3))
+    tri[:5, 2] = tri[:5, 1]  # degenerate: a segment
+    tri[5:10, 2] = tri[5:10, 0] + 1e-9 * rng.normal(size=(5, 3))  # slivers
+    v, f = tri.reshape(-1, 3), np.arange(3 * n).reshape(n, 3)
+    on, _ = sample_surface(v, f, 300, rng)
+    q = np.concatenate([on, on + rng.normal(0, 0.3, on.shape), rng.uniform(-40, 40, (100, 3))])
+    brute = _brute_distance(q, tri)
+    np.testing.assert_allclose(distance_to_surface(q, v, f, n_guide=500), brute, atol=1e-12)
+    monkeypatch.setattr(M, "_FRONTIER_MAX", 64)
+    np.testing.assert_allclose(distance_to_surface(q, v, f, n_guide=500), brute, atol=1e-12)
+    # the threshold decision agrees with the exact distance for every point
+    s, sf = sample_surface(v, f, 500, np.random.default_rng(0))
+    surf = M._surface(v, f, s, sf)
+    for tau in (0.01, 0.2, 1.0):
+        np.testing.assert_array_equal(M._within(q, surf, tau, 8), brute <= tau)

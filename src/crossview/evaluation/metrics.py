@@ -12,16 +12,22 @@ the relative pose error follows the TUM RGB-D definition with evo's pairing, so
 both match `evo_ape` / `evo_rpe` numbers.
 
 Meshes. Precision / recall / F-score at a distance tau (Knapitsch et al. 2017,
-Tanks and Temples), but with distances from samples to the other *surface*:
-sample-to-sample distances overstate the error by up to the sample spacing,
-which at city scale (10^6 m² at 200k samples: ~2 m) dwarfs any useful tau. A
-KD-tree over each mesh's face centroids and surface samples proposes k
-candidate faces per query point; the exact point-triangle distance to those is
-taken. That is an upper bound on the true distance that equals it unless the
-closest face is absent from the k nearest guide points, which needs the query
-to lie near a junction where another surface is much more finely tessellated;
-the error is then bounded by the guide spacing. A query whose nearest guide
-point (itself on the surface) is within tau is decided without the exact step.
+Tanks and Temples), with exact distances from samples to the other *surface*.
+Sample-to-sample distances overstate the error by the sample spacing, which at
+city scale dwarfs any useful tau (measured on a 10^6-face, 600 m x 600 m
+mesh at tau = 0.2 m: 16M reference samples still gave P = 0.745 against the
+exact 0.783, and took 21 s). trimesh.proximity needs rtree, which crossview
+does not depend on, and embree only casts rays. So each decision takes up to
+three steps, cheapest first:
+1. a KD-tree over guide points (face centroids and surface samples, all lying
+   on the surface): a guide point within tau settles it;
+2. the exact point-triangle distance to the faces of the k nearest guide points
+   settles most of the rest, but can miss the closest face (about 2 % of
+   decisions on that city mesh, 1 % for a mesh against itself);
+3. whatever is left goes to an implicit linear BVH (faces in Morton order of
+   their centroids) searched within radius tau, which is exact.
+For a 10^6-face mesh against another, 200k samples each, the whole
+`mesh_accuracy` takes about 8 s on 2 cores.
 """
 from __future__ import annotations
 
@@ -42,6 +48,7 @@ NMAD_SCALE = 1.4826  # makes the NMAD equal the standard deviation for normal er
 _LOCAL_CRS_WKT = 'LOCAL_CS["crossview local",UNIT["metre",1]]'
 
 _QUERY_CHUNK = 65536  # bounds the (chunk, k, 3, 3) candidate-triangle array to ~40 MB
+_FRONTIER_MAX = 4_000_000  # (point, face) pairs alive in one BVH search: ~0.5 GB of temporaries
 
 
 def _valid(a: np.ndarray, nodata: float | None) -> np.ndarray:
@@ -120,7 +127,7 @@ def resample_to_grid(src: np.ndarray, src_transform: Affine, dst_transform: Affi
     is_bool = src.dtype == bool
     discrete = is_bool or np.issubdtype(src.dtype, np.integer)
     method = Resampling[resampling or ("nearest" if discrete else "bilinear")]
-    no_value = nodata is None or (isinstance(nodata, float) and math.isnan(nodata))
+    no_value = nodata is None or math.isnan(float(nodata))
     if is_bool:
         data, src_nd, fill = src.astype(np.uint8), None, 0
     elif discrete:
@@ -340,6 +347,10 @@ class _Bvh:
     triangles: np.ndarray  # (F, 3, 3), Morton-ordered, padded to a whole number of leaves
     levels: tuple[tuple[np.ndarray, np.ndarray], ...]
     leaf: int
+    tri_lo: np.ndarray  # (F, 3) per-triangle boxes and planes: cheap lower bounds
+    tri_hi: np.ndarray  # that spare most exact point-triangle tests in a leaf
+    normal: np.ndarray  # (F, 3) unit normals, zero for degenerate and sliver triangles
+    offset: np.ndarray  # (F,) normal · first vertex
 
 
 def _bvh(tri: np.ndarray, leaf: int = 8) -> _Bvh:
@@ -361,7 +372,14 @@ def _bvh(tri: np.ndarray, leaf: int = 8) -> _Bvh:
     while len(levels[-1][0]) > 1:
         l, h = levels[-1]
         levels.append((np.minimum(l[0::2], l[1::2]), np.maximum(h[0::2], h[1::2])))
-    return _Bvh(t, tuple(reversed(levels)), leaf)
+    nrm = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    length = np.linalg.norm(nrm, axis=1, keepdims=True)
+    edge2 = np.max(np.sum((t - np.roll(t, 1, axis=1)) ** 2, axis=2), axis=1, keepdims=True)
+    # A sliver's computed normal is off by ~1e-16·edge²/area radians; below this
+    # shape ratio its plane could wrongly exclude it, so it gets no plane test.
+    nrm = np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 1e-6 * edge2)
+    return _Bvh(t, tuple(reversed(levels)), leaf, t.min(axis=1), t.max(axis=1), nrm,
+                np.einsum("ij,ij->i", nrm, t[:, 0]))
 
 
 def _box_distance(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -378,7 +396,8 @@ def _point_triangle_distance(tri: np.ndarray, p: np.ndarray) -> np.ndarray:
 def _bvh_min_distance(points: np.ndarray, bvh: _Bvh, radius: np.ndarray) -> np.ndarray:
     """Distance to the nearest face per point if it is within the point's radius,
     else inf: a subtree whose box is farther than the radius holds no such face,
-    so the search stays small when the radius is."""
+    so the search stays small when the radius is. Halves the batch and starts
+    again when the frontier outgrows `_FRONTIER_MAX` (large radii)."""
     q = np.arange(len(points))
     node = np.zeros(len(points), np.int64)
     for depth, (lo, hi) in enumerate(bvh.levels):
@@ -387,8 +406,16 @@ def _bvh_min_distance(points: np.ndarray, bvh: _Bvh, radius: np.ndarray) -> np.n
             node = 2 * np.repeat(node, 2) + np.tile([0, 1], len(node))
         keep = _box_distance(points[q], lo[node], hi[node]) <= radius[q]
         q, node = q[keep], node[keep]
+        if len(q) * bvh.leaf > _FRONTIER_MAX and len(points) > 1:
+            h = len(points) // 2
+            return np.concatenate([_bvh_min_distance(points[:h], bvh, radius[:h]),
+                                   _bvh_min_distance(points[h:], bvh, radius[h:])])
     face = (node[:, None] * bvh.leaf + np.arange(bvh.leaf)).ravel()
     q = np.repeat(q, bvh.leaf)
+    p = points[q]
+    plane = np.abs(np.einsum("ij,ij->i", bvh.normal[face], p) - bvh.offset[face])
+    keep = (plane <= radius[q]) & (_box_distance(p, bvh.tri_lo[face], bvh.tri_hi[face]) <= radius[q])
+    q, face = q[keep], face[keep]
     out = np.full(len(points), np.inf)
     np.minimum.at(out, q, _point_triangle_distance(bvh.triangles[face], points[q]))
     return out

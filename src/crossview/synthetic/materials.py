@@ -349,7 +349,7 @@ def _building_rows(buildings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     edges = []
     n_edges = 0
     for i, b in enumerate(buildings):
-        f, r = b.facade, b.roof
+        f, r = b.facade, b.roof_material
         row = rows[i]
         row[_B_BASE], row[_B_STOREY], row[_B_NSTOREY], row[_B_STYLE] = b.base_z, b.storey_height, b.storeys, f.style
         row[_B_COL:_B_COL + 4] = f.colour

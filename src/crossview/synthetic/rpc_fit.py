@@ -8,10 +8,10 @@ with real imagery. `fit_rpc` turns the physical model into an `RPCModel`:
 2. normalise ground and image coordinates to [-1, 1] on that grid;
 3. linearise ``r = Num(P, L, H) / Den(P, L, H)`` into ``Num - r * Den = 0``
    with the constant of ``Den`` fixed to 1: 39 unknowns per image coordinate;
-4. solve it by least squares, Tikhonov-regularised on the denominator, and reweight each equation
-   by ``1 / Den`` (``1 / Den²`` in the normal equations) from the previous
-   solution, so the residual minimised becomes the true image-space error
-   rather than the error scaled by the denominator;
+4. solve it by least squares, Tikhonov-regularised on the denominator, and
+   reweight each equation by ``1 / Den`` (``1 / Den²`` in the normal equations)
+   from the previous solution, so the residual minimised becomes the true
+   image-space error rather than the error scaled by the denominator;
 5. measure the error on a denser check grid staggered against the fitting
    nodes, so it is an interpolation error, not a fitting residual.
 """
@@ -103,7 +103,9 @@ def fit_rpc(project: Projector, lon_range: tuple[float, float], lat_range: tuple
     least 4 heights, or the cubic height terms are unconstrained). `reg` is the
     Tikhonov weight on the 19 free denominator coefficients that keeps the
     39-unknown systems solvable when the camera is nearly affine and numerator
-    and denominator could share factors.
+    and denominator could share factors. From orbit the default costs < 1e-8 px;
+    it holds back the strong denominators of a close camera (about 1e-3 px at
+    2 km range, 0.005 px at 1 km), where reg=0 fits to ~1e-6 px.
     """
     (lon0, lon1), (lat0, lat1), (h0, h1) = (tuple(map(float, r)) for r in (lon_range, lat_range, h_range))
     if not (lon1 > lon0 and lat1 > lat0 and h1 > h0):
