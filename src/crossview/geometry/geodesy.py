@@ -88,6 +88,13 @@ class LocalFrame:
         lon, lat = utm_to_lonlat(xyz[..., 0] + self.origin[0], xyz[..., 1] + self.origin[1], self.epsg)
         return lon, lat, xyz[..., 2] + self.origin[2]
 
+    def grid_convergence_deg(self) -> float:
+        """Angle of true north clockwise from grid north at the origin: a true azimuth
+        (metadata: sun, satellite) is this much larger in the grid (local x/y) frame."""
+        lon, lat, _ = self.local_to_lonlath(np.zeros((1, 3)))
+        e, n = lonlat_to_utm(np.array([lon[0], lon[0]]), np.array([lat[0], lat[0] + 1e-3]), self.epsg)
+        return float(np.degrees(np.arctan2(e[1] - e[0], n[1] - n[0])))
+
     @property
     def crs_wkt(self) -> str:
         return CRS.from_epsg(self.epsg).to_wkt()

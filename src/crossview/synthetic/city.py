@@ -35,9 +35,9 @@ TREE_ID_OFFSET = 1_000_000_000          # face_object >= this: a tree
 TREE_IDS_PER_BLOCK = 10_000
 WALL_DEPTH_M = 1.0
 PARAPET_THICKNESS_M = 0.3
-# terrain noise std is 1/3 per unit amplitude; this makes `terrain_amplitude_m` about
-# the peak-to-peak relief of a square one `terrain_wavelength_m` on a side (measured)
-_TERRAIN_SCALE = 0.5
+# makes `terrain_amplitude_m` the median peak-to-peak relief of a square one
+# `terrain_wavelength_m` on a side (measured over 80 seeds, 3-5 octaves)
+_TERRAIN_SCALE = 0.775
 
 
 def _rng(seed: int, *key) -> np.random.Generator:
@@ -681,9 +681,9 @@ def _make_block(spec: CitySpec, lat: _Lattice, streets: _Streets, cells: list, e
 # -- buildings -------------------------------------------------------------------------
 
 # parcel side (m), extra half gap between neighbours (m), share of parcels left as yards
-_DENSITY = {"low": ((12.0, 22.0), (0.0, 2.0), 0.15),
-            "mid": ((18.0, 32.0), (0.0, 1.0), 0.08),
-            "high": ((24.0, 45.0), (0.0, 1.5), 0.08)}
+_DENSITY = {"low": ((16.0, 26.0), (0.0, 2.0), 0.12),
+            "mid": ((20.0, 34.0), (0.0, 1.0), 0.06),
+            "high": ((26.0, 48.0), (0.0, 1.5), 0.06)}
 
 
 def _subdivide(poly: Polygon, target: float, rng: np.random.Generator, depth: int = 0) -> list[Polygon]:

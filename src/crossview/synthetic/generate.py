@@ -52,7 +52,8 @@ def _seed(seed: int, purpose: str, *idx: int) -> np.random.Generator:
 @lru_cache(maxsize=2)
 def get_views(scene: str, seed: int) -> tuple[SatelliteView, ...]:
     w = get_world(scene, seed)
-    return tuple(plan_views(SIZES[scene].views, _seed(seed, "views"), w.bounds, (SITE_LON, SITE_LAT)))
+    return tuple(plan_views(SIZES[scene].views, _seed(seed, "views"), w.bounds, (SITE_LON, SITE_LAT),
+                            convergence_deg=w.frame.grid_convergence_deg()))
 
 
 # -- executor tasks (module level so Dask can pickle them by reference) ---------------

@@ -33,11 +33,16 @@ class SatelliteView:
     sun_elevation_deg: float
     sun_azimuth_deg: float
     off_nadir_deg: float
-    sat_azimuth_deg: float
+    sat_azimuth_deg: float       # true azimuths, as product metadata gives them
     gsd_m: float
     bias_px: np.ndarray          # (2,) col, row added to the RPC
     gain: float                  # radiometric gain of the acquisition
     haze: float                  # additive path radiance
+    grid_convergence_deg: float = 0.0   # true -> local grid azimuth offset
+
+    @property
+    def sun_grid(self) -> np.ndarray:
+        return sun_direction(self.sun_elevation_deg, self.sun_azimuth_deg + self.grid_convergence_deg)
 
     @property
     def width(self) -> int:
@@ -105,7 +110,8 @@ def look_at_camera(target: np.ndarray, off_nadir_deg: float, sat_azimuth_deg: fl
 
 
 def plan_views(n_views: int, rng: np.random.Generator, bounds: tuple[float, float, float, float, float, float],
-               lon_lat: tuple[float, float], gsd_range=(0.3, 0.5)) -> list[SatelliteView]:
+               lon_lat: tuple[float, float], gsd_range=(0.3, 0.5), convergence_deg: float = 0.0
+               ) -> list[SatelliteView]:
     """Acquisitions over several years; about a third come as same-pass (in-track) pairs."""
     xmin, ymin, xmax, ymax, zmin, zmax = bounds
     target = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2, (zmin + zmax) / 2])
@@ -125,11 +131,13 @@ def plan_views(n_views: int, rng: np.random.Generator, bounds: tuple[float, floa
             t = when + timedelta(seconds=dt_s)
             el, sun_az = solar_position(t, lon_lat[1], lon_lat[0])
             off = float(rng.uniform(2, 30)) if not in_track else float(rng.uniform(8, 28))
-            cam = look_at_camera(target, off, az, float(rng.normal(0, 6)), gsd * (1 + 0.05 * rng.normal()), corners)
+            cam = look_at_camera(target, off, az + convergence_deg, float(rng.normal(0, 6)),
+                                 gsd * (1 + 0.05 * rng.normal()), corners)
             bias = rng.uniform(2, 5, 2) * rng.choice([-1, 1], 2)
             view_gsd = float(np.linalg.norm(cam.center - target) / cam.intrinsics.fx)
             views.append(SatelliteView(f"view_{i:02d}", cam, t, el, sun_az, off, az, view_gsd, bias,
-                                       float(rng.uniform(0.85, 1.15)), float(rng.uniform(0.02, 0.06))))
+                                       float(rng.uniform(0.85, 1.15)), float(rng.uniform(0.02, 0.06)),
+                                       convergence_deg))
             i += 1
     return views[:n_views]
 
@@ -153,7 +161,7 @@ def render_view_rows(view: SatelliteView, caster: RayCaster, albedo: AlbedoFn, r
     # start the rays just above the scene: Embree works in float32
     t0 = (C[2] - (caster.zmax + 5.0)) / -dirs[:, 2]
     hits = caster.cast(C + dirs * t0[:, None], dirs)
-    light = Lighting(sun_direction(view.sun_elevation_deg, view.sun_azimuth_deg), 1.0, 0.22)
+    light = Lighting(view.sun_grid, 1.0, 0.22)
     rad = shade(caster, hits, albedo, light, 4).reshape(b - a, W, 4)
     rad = rad * view.gain + view.haze
     from scipy.ndimage import gaussian_filter

@@ -60,7 +60,8 @@ class CitySpec:
     street_jitter_m: float = 2.0             # per-intersection displacement
     street_skew_deg: float = 1.5             # per-line direction change, capped by the extent
     street_omit_fraction: float = 0.12       # share of interior street segments dropped (bigger blocks)
-    terrain_amplitude_m: float = 8.0         # about the peak-to-peak relief over the extent
+    # median peak-to-peak relief over a square one wavelength wide (more over a larger city)
+    terrain_amplitude_m: float = 8.0
     terrain_wavelength_m: float = 400.0      # longest terrain octave
     terrain_octaves: int = 4
     terrain_step_m: float = 2.0
@@ -138,6 +139,6 @@ _PRESETS = {
                       terrain_wavelength_m=220.0, terrain_octaves=3, downtown_radius_m=70.0,
                       street_omit_fraction=0.08),
     "medium": CitySpec(),
-    "large": CitySpec(extent_m=(2000.0, 2000.0), terrain_amplitude_m=14.0, terrain_wavelength_m=900.0,
+    "large": CitySpec(extent_m=(2000.0, 2000.0), terrain_amplitude_m=12.0, terrain_wavelength_m=900.0,
                       terrain_octaves=5, downtown_radius_m=450.0),
 }
