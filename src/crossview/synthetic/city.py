@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 import shapely
@@ -687,17 +687,20 @@ _DENSITY = {"low": ((16.0, 26.0), (0.0, 2.0), 0.12),
 
 
 def _subdivide(poly: Polygon, target: float, rng: np.random.Generator, depth: int = 0) -> list[Polygon]:
-    """Split across the longer side at a random 35-65 % until parcels are about `target`."""
+    """Cut a parcel of about `target` (+-20 %) off the longer side until none exceeds ~1.25 `target`."""
     x0, y0, x1, y1 = poly.bounds
     w, h = x1 - x0, y1 - y0
-    if max(w, h) <= target * rng.uniform(0.85, 1.3) or depth >= 12:
+    side = max(w, h)
+    if side <= target * rng.uniform(1.1, 1.4) or depth >= 24:
         return [poly]
+    n = max(2, int(round(side / target)))
+    frac = rng.uniform(0.8, 1.2) / n
     if w >= h:
-        cut = x0 + w * rng.uniform(0.35, 0.65)
+        cut = x0 + w * frac
         halves = (shapely.clip_by_rect(poly, x0 - 1, y0 - 1, cut, y1 + 1),
                   shapely.clip_by_rect(poly, cut, y0 - 1, x1 + 1, y1 + 1))
     else:
-        cut = y0 + h * rng.uniform(0.35, 0.65)
+        cut = y0 + h * frac
         halves = (shapely.clip_by_rect(poly, x0 - 1, y0 - 1, x1 + 1, cut),
                   shapely.clip_by_rect(poly, x0 - 1, cut, x1 + 1, y1 + 1))
     out = []
@@ -751,7 +754,7 @@ def _l_shape(x: float, y: float, w: float, h: float, rng: np.random.Generator) -
 
 
 def _courtyard(x: float, y: float, w: float, h: float, rng: np.random.Generator) -> Polygon:
-    t = min(rng.uniform(7.0, 11.0), (min(w, h) - 6.0) / 2)
+    t = min(rng.uniform(7.0, 10.0), (min(w, h) - 6.0) / 2)
     hole = [(x + t, y + t), (x + t, y + h - t), (x + w - t, y + h - t), (x + w - t, y + t)]
     return Polygon([(x, y), (x + w, y), (x + w, y + h), (x, y + h)], [hole])
 
@@ -771,6 +774,7 @@ def _min_terrain(poly: Polygon, terrain: Terrain, step: float) -> float:
     pts = []
     for ring in [poly.exterior, *poly.interiors]:
         n = max(8, int(math.ceil(ring.length / 1.0)))
+        pts.append(shapely.get_coordinates(ring))
         pts.append(shapely.get_coordinates(shapely.line_interpolate_point(ring, np.linspace(0, ring.length, n))))
     x0, y0, x1, y1 = poly.bounds
     gx, gy = np.meshgrid(np.arange(x0, x1, step), np.arange(y0, y1, step))
@@ -801,57 +805,65 @@ def _rooftop_objects(rng: np.random.Generator, roof: Polygon, orientation: float
     return tuple(out)
 
 
+def _plan(spec: CitySpec, kind: str, rng: np.random.Generator, w: float, h: float) -> tuple[str, int, bool]:
+    """(shape, storeys, gable) for a building in a free rectangle w x h."""
+    storeys = _storeys(rng, kind, w * h, spec)
+    shape = "rect"
+    if min(w, h) >= 22.0 and kind != "low" and rng.random() < spec.courtyard_fraction:
+        shape = "courtyard"
+        storeys = int(np.clip(storeys, 3, 8))
+    elif min(w, h) >= 14.0 and rng.random() < spec.l_shape_fraction:
+        shape = "L"
+    p_gable = {"low": min(1.0, 1.6 * spec.pitched_roof_fraction), "mid": 0.5 * spec.pitched_roof_fraction,
+               "high": 0.0}[kind]
+    gable = shape == "rect" and storeys <= 4 and rng.random() < p_gable
+    return shape, storeys, gable
+
+
+def _local_footprint(shape: str, gable: bool, rect, rng: np.random.Generator) -> Polygon:
+    """The footprint inside the free rectangle, in the block frame, before its skew."""
+    x0, y0, x1, y1 = rect
+    w, h = x1 - x0, y1 - y0
+    fill = (0.65, 1.0) if shape == "rect" else (0.85, 1.0)
+    fw, fh = w * rng.uniform(*fill), h * rng.uniform(*fill)
+    # a gable over a deep plan would make an absurdly tall roof
+    short_cap = rng.uniform(8.0, 16.0)
+    if gable and min(fw, fh) > short_cap:
+        fw, fh = (short_cap, fh) if fw < fh else (fw, short_cap)
+    fw, fh = max(fw, 6.0), max(fh, 6.0)
+    px, py = x0 + rng.uniform(0, w - fw), y0 + rng.uniform(0, h - fh)
+    if shape == "L":
+        return _l_shape(px, py, fw, fh, rng)
+    if shape == "courtyard":
+        return _courtyard(px, py, fw, fh, rng)
+    return box(px, py, px + fw, py + fh)
+
+
+def _skewed_into(local: Polygon, region: Polygon, skew: float) -> tuple[Polygon, float] | None:
+    """The footprint turned by `skew`, shrunk until it fits the region (else unturned)."""
+    c = local.envelope.centroid
+    fp = affinity.rotate(local, skew, origin=c, use_radians=True)
+    for _ in range(12):
+        if region.contains(fp):
+            return fp, skew
+        fp = affinity.scale(fp, 0.96, 0.96, origin=c)
+    return (local, 0.0) if region.contains(local) else None
+
+
 def _make_building(spec: CitySpec, block: Block, rng: np.random.Generator, region: Polygon,
                    origin: tuple[float, float], terrain: Terrain, bid: int) -> Building | None:
     """One building inside `region` (block frame: x along the block's first side)."""
     shapely.prepare(region)
     rect = _inscribed_rect(region)
-    if rect is None:
+    if rect is None or min(rect[2] - rect[0], rect[3] - rect[1]) < 6.0:
         return None
-    x0, y0, x1, y1 = rect
-    W, H = x1 - x0, y1 - y0
-    if min(W, H) < 6.0:
+    shape, storeys, gable = _plan(spec, block.kind, rng, rect[2] - rect[0], rect[3] - rect[1])
+    local = _local_footprint(shape, gable, rect, rng)
+    fitted = _skewed_into(local, region, math.radians(rng.uniform(-1, 1) * spec.building_skew_deg))
+    if fitted is None:
         return None
-    kind = block.kind
-    storeys = _storeys(rng, kind, W * H, spec)
-    shape = "rect"
-    if min(W, H) >= 26.0 and kind != "low" and rng.random() < spec.courtyard_fraction:
-        shape = "courtyard"
-        storeys = int(np.clip(storeys, 3, 8))
-    elif min(W, H) >= 14.0 and rng.random() < spec.l_shape_fraction:
-        shape = "L"
-    fill = (0.65, 1.0) if shape == "rect" else (0.85, 1.0)
-    fw, fh = W * rng.uniform(*fill), H * rng.uniform(*fill)
-    p_gable = {"low": min(1.0, 2.0 * spec.pitched_roof_fraction), "mid": 0.5 * spec.pitched_roof_fraction,
-               "high": 0.0}[kind]
-    gable = shape == "rect" and storeys <= 4 and rng.random() < p_gable
-    short_cap = rng.uniform(8.0, 16.0)
-    if gable and min(fw, fh) > short_cap:
-        if fw < fh:
-            fw = short_cap
-        else:
-            fh = short_cap
-    fw, fh = max(fw, 6.0), max(fh, 6.0)
-    px, py = x0 + rng.uniform(0, W - fw), y0 + rng.uniform(0, H - fh)
-    if shape == "L":
-        local = _l_shape(px, py, fw, fh, rng)
-    elif shape == "courtyard":
-        local = _courtyard(px, py, fw, fh, rng)
-    else:
-        local = box(px, py, px + fw, py + fh)
-    skew = math.radians(rng.uniform(-1, 1) * spec.building_skew_deg)
-    centre = (px + fw / 2, py + fh / 2)
-    fp = affinity.rotate(local, skew, origin=centre, use_radians=True)
-    for _ in range(12):
-        if region.contains(fp):
-            break
-        fp = affinity.scale(fp, 0.96, 0.96, origin=centre)
-    else:
-        fp, skew = local, 0.0
-        if not region.contains(fp):
-            return None
-    footprint = orient(affinity.rotate(fp, block.orientation, origin=origin, use_radians=True), 1.0)
-    orientation = block.orientation + skew
+    footprint = orient(affinity.rotate(fitted[0], block.orientation, origin=origin, use_radians=True), 1.0)
+    orientation = block.orientation + fitted[1]
     storey_h = float(rng.uniform(*spec.storey_height_m))
     base = _min_terrain(footprint, terrain, spec.terrain_step_m)
     eave = base + storeys * storey_h
@@ -913,20 +925,29 @@ def _block_buildings(spec: CitySpec, block: Block, rng: np.random.Generator, ter
 # -- trees -----------------------------------------------------------------------------
 
 @dataclass(frozen=True)
-class _TreeDraws:
-    """Everything random about a batch of candidate trees, drawn up front so the rng
-    sequence does not depend on which candidates survive."""
+class _Site:
+    """A candidate tree, its random properties drawn whether or not it is planted,
+    so the rng sequence does not depend on which candidates survive."""
 
-    radius: np.ndarray
-    trunk_height: np.ndarray
-    crown_ratio: np.ndarray
-    tint: np.ndarray
+    x: float
+    y: float
+    kind: str
+    radius: float              # already capped by the clearance at this site
+    trunk_height: float
+    crown_ratio: float
+    tint: tuple[float, float, float, float]
 
-    @classmethod
-    def draw(cls, rng: np.random.Generator, n: int, lo: float, hi: float) -> _TreeDraws:
-        return cls(rng.uniform(lo, hi, n), rng.uniform(1.8, 3.2, n), rng.uniform(0.8, 1.3, n),
-                   np.c_[rng.uniform(0.8, 1.4, n), rng.uniform(0.85, 1.25, n), rng.uniform(0.85, 1.15, n),
-                         rng.uniform(0.8, 1.15, n)])
+
+def _sites(rng: np.random.Generator, pts: np.ndarray, kind: str, lo: float, hi: float,
+           r_max: np.ndarray) -> list[_Site]:
+    n = len(pts)
+    radius = np.minimum(rng.uniform(lo, hi, n), r_max)
+    trunk = rng.uniform(1.8, 3.2, n) + (1.0 if kind == "street" else 0.0)  # street trees clear the traffic
+    ratio = rng.uniform(0.8, 1.3, n)
+    tint = np.c_[rng.uniform(0.8, 1.4, n), rng.uniform(0.85, 1.25, n), rng.uniform(0.85, 1.15, n),
+                 rng.uniform(0.8, 1.15, n)]
+    return [_Site(float(pts[i, 0]), float(pts[i, 1]), kind, float(radius[i]), float(trunk[i]), float(ratio[i]),
+                  tuple(float(v) for v in tint[i])) for i in range(n)]
 
 
 def _street_clearance(p: np.ndarray, g: StreetGraph, near: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -941,73 +962,78 @@ def _street_clearance(p: np.ndarray, g: StreetGraph, near: np.ndarray) -> tuple[
     return (d - hc).min(axis=1), (d < hw).any(axis=1)
 
 
-def _block_trees(spec: CitySpec, block: Block, rng: np.random.Generator, buildings: list[Building],
-                 terrain: Terrain, streets: _Streets, ext_box: Polygon) -> list[Tree]:
+def _distance_to(geom, pts: np.ndarray) -> np.ndarray:
+    return shapely.distance(geom, shapely.points(pts)) if geom is not None else np.full(len(pts), np.inf)
+
+
+def _street_sites(spec: CitySpec, block: Block, rng: np.random.Generator, built, streets: _Streets,
+                  ext_box: Polygon) -> list[_Site]:
+    """Rows of trees in the middle of the sidewalk along some of the block's sides."""
     lo, hi = spec.crown_radius_m
-    built = shapely.union_all([b.footprint for b in buildings]) if buildings else None
-    g = streets.graph
     near = streets.near(block.cell_polygon.buffer(1.0))
-    trees: list[Tree] = []
-    ext_ring = ext_box.exterior
-
-    def accept(p, kind, draws, i, r_max):
-        r = min(float(draws.radius[i]), r_max)
-        if r < lo:
-            return
-        for t in trees:
-            if math.hypot(t.x - p[0], t.y - p[1]) < 0.8 * (r + t.crown_radius):
-                return
-        ch = r * float(draws.crown_ratio[i])
-        trees.append(Tree(TREE_ID_OFFSET + block.index * TREE_IDS_PER_BLOCK + len(trees), block.index,
-                          float(p[0]), float(p[1]), float(terrain.height(p[0], p[1])),
-                          float(draws.trunk_height[i]) + 0.25 * r, 0.1 + 0.035 * r, r, ch, kind,
-                          tuple(float(v) for v in draws.tint[i])))
-
-    # rows along the sidewalks of the block's street sides
     ring = np.asarray(block.polygon.exterior.coords)
+    out: list[_Site] = []
     for p0, p1 in zip(ring[:-1], ring[1:]):
         d = p1 - p0
         ln = float(np.hypot(*d))
         if ln < 15.0:
             continue
-        mid = shapely.Point((p0 + p1) / 2)
         planted = rng.random() < spec.street_tree_fraction
         spacing = rng.uniform(*spec.street_tree_spacing_m)
-        if not planted or ext_ring.distance(mid) < 1.0:
+        if not planted or ext_box.exterior.distance(shapely.Point((p0 + p1) / 2)) < 1.0:
             continue
         n = int((ln - 10.0) // spacing) + 1
         offs = 5.0 + (ln - 10.0 - (n - 1) * spacing) / 2 + np.arange(n) * spacing
-        normal = np.array([d[1], -d[0]]) / ln
-        pts = p0 + np.outer(offs / ln, d) + normal * (spec.sidewalk_m / 2)
-        draws = _TreeDraws.draw(rng, n, lo, min(hi, 4.0))
-        clear, on_walk = _street_clearance(pts, g, near)
-        d_b = shapely.distance(built, shapely.points(pts)) if built is not None else np.full(n, np.inf)
+        pts = p0 + np.outer(offs / ln, d) + np.array([d[1], -d[0]]) / ln * (spec.sidewalk_m / 2)
+        sites = _sites(rng, pts, "street", lo, min(hi, 4.0), _distance_to(built, pts) - 0.5)
+        clear, on_walk = _street_clearance(pts, streets.graph, near)
         inside = shapely.contains_xy(ext_box.buffer(-1.0), pts[:, 0], pts[:, 1])
-        for i in range(n):
-            if clear[i] >= 0.4 and on_walk[i] and inside[i] and len(trees) < TREE_IDS_PER_BLOCK:
-                accept(pts[i], "street", draws, i, float(d_b[i]) - 0.5)
+        out += [s for s, ok in zip(sites, (clear >= 0.4) & on_walk & inside) if ok]
+    return out
 
-    # scattered trees in parks and yards
+
+def _scattered_sites(spec: CitySpec, block: Block, rng: np.random.Generator, buildings: list[Building],
+                     built) -> tuple[list[_Site], int]:
+    """Candidates for park or yard trees, and how many of them to plant."""
+    lo, hi = spec.crown_radius_m
     density = spec.tree_density_per_ha / 1e4 * (1.0 if block.kind == "park" else spec.yard_tree_factor)
     free_area = block.polygon.area - sum(b.footprint.area for b in buildings)
-    n_target = int(rng.poisson(max(density * free_area, 0.0)))
-    m = 8 * n_target + 8
+    quota = int(rng.poisson(max(density * free_area, 0.0)))
+    m = 8 * quota + 8
     x0, y0, x1, y1 = block.polygon.bounds
     pts = np.c_[rng.uniform(x0, x1, m), rng.uniform(y0, y1, m)]
-    draws = _TreeDraws.draw(rng, m, lo, hi)
-    kind = "park" if block.kind == "park" else "yard"
+    # crowns may overhang the sidewalk but not reach a neighbouring block's walls
+    r_max = np.minimum(_distance_to(built, pts) - 0.5, _distance_to(block.polygon.exterior, pts) + 1.5)
+    sites = _sites(rng, pts, "park" if block.kind == "park" else "yard", lo, hi, r_max)
     inside = shapely.contains_xy(block.polygon.buffer(-1.0), pts[:, 0], pts[:, 1])
-    d_b = shapely.distance(built, shapely.points(pts)) if built is not None else np.full(m, np.inf)
-    # crowns may overhang the sidewalk, not reach a neighbouring block's walls
-    d_edge = shapely.distance(block.polygon.exterior, shapely.points(pts))
-    placed = 0
-    for i in np.flatnonzero(inside):
-        if placed >= n_target or len(trees) >= TREE_IDS_PER_BLOCK:
+    return [s for s, ok in zip(sites, inside) if ok], quota
+
+
+def _plant(sites: list[_Site], quota: int, trees: list[Tree], block: Block, terrain: Terrain,
+           min_radius: float) -> list[Tree]:
+    """Trees at the sites, in order, that keep their crowns mostly apart (up to `quota`)."""
+    out: list[Tree] = []
+    for s in sites:
+        if len(out) >= quota or len(trees) + len(out) >= TREE_IDS_PER_BLOCK:
             break
-        before = len(trees)
-        accept(pts[i], kind, draws, i, min(float(d_b[i]) - 0.5, float(d_edge[i]) + 1.5))
-        placed += len(trees) - before
-    return trees
+        if s.radius < min_radius:
+            continue
+        if any(math.hypot(t.x - s.x, t.y - s.y) < 0.8 * (s.radius + t.crown_radius) for t in trees + out):
+            continue
+        out.append(Tree(TREE_ID_OFFSET + block.index * TREE_IDS_PER_BLOCK + len(trees) + len(out), block.index,
+                        s.x, s.y, float(terrain.height(s.x, s.y)), s.trunk_height + 0.25 * s.radius,
+                        0.1 + 0.035 * s.radius, s.radius, s.radius * s.crown_ratio, s.kind, s.tint))
+    return out
+
+
+def _block_trees(spec: CitySpec, block: Block, rng: np.random.Generator, buildings: list[Building],
+                 terrain: Terrain, streets: _Streets, ext_box: Polygon) -> list[Tree]:
+    built = shapely.union_all([b.footprint for b in buildings]) if buildings else None
+    lo = spec.crown_radius_m[0]
+    trees = _plant(_street_sites(spec, block, rng, built, streets, ext_box), TREE_IDS_PER_BLOCK, [], block,
+                   terrain, lo)
+    sites, quota = _scattered_sites(spec, block, rng, buildings, built)
+    return trees + _plant(sites, quota, trees, block, terrain, lo)
 
 
 # -- layout ----------------------------------------------------------------------------
@@ -1033,6 +1059,9 @@ def city_layout(spec: CitySpec, seed: int, bounds=None) -> CityLayout:
     ext_box = box(*extent)
     terrain = Terrain(seed, spec.terrain_amplitude_m, spec.terrain_wavelength_m, spec.terrain_octaves)
     lat = _street_lattice(spec, seed)
+    n_cells = lat.cell_shape[0] * lat.cell_shape[1]
+    if TREE_ID_OFFSET + n_cells * TREE_IDS_PER_BLOCK > np.iinfo(np.int32).max:
+        raise ValueError(f"{n_cells} blocks are too many for int32 object ids; use tiles of a smaller city")
     graph = _street_graph(lat, extent, spec.sidewalk_m)
     streets = _Streets.of(graph)
     downtown = _rng(seed, "downtown").uniform(-0.1, 0.1, 2) * np.asarray(spec.extent_m)
@@ -1054,24 +1083,22 @@ def city_layout(spec: CitySpec, seed: int, bounds=None) -> CityLayout:
 
 # -- mesh ------------------------------------------------------------------------------
 
-class _MeshBuilder:
-    def __init__(self):
-        self.v, self.f, self.m, self.o = [], [], [], []
-        self.n = 0
+@dataclass(frozen=True, eq=False)
+class _Part:
+    vertices: np.ndarray       # (n, 3)
+    faces: np.ndarray          # (m, 3), indices into `vertices`
+    material: int
+    obj: int
 
-    def add(self, v: np.ndarray, f: np.ndarray, material: int, obj: int) -> None:
-        if not len(f):
-            return
-        self.v.append(v)
-        self.f.append(f + self.n)
-        self.m.append(np.full(len(f), material, np.uint8))
-        self.o.append(np.full(len(f), obj, np.int32))
-        self.n += len(v)
 
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        return (np.ascontiguousarray(np.concatenate(self.v), np.float64),
-                np.ascontiguousarray(np.concatenate(self.f), np.int64),
-                np.concatenate(self.m), np.concatenate(self.o))
+def _concat(parts: list[_Part]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    parts = [p for p in parts if len(p.faces)]
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    v = np.concatenate([p.vertices for p in parts])
+    f = np.concatenate([p.faces + o for p, o in zip(parts, offsets)])
+    mat = np.concatenate([np.full(len(p.faces), p.material, np.uint8) for p in parts])
+    obj = np.concatenate([np.full(len(p.faces), p.obj, np.int32) for p in parts])
+    return np.ascontiguousarray(v, np.float64), np.ascontiguousarray(f, np.int64), mat, obj
 
 
 def _ring(coords) -> np.ndarray:
@@ -1104,46 +1131,46 @@ def _cap(poly: Polygon, z: float) -> tuple[np.ndarray, np.ndarray]:
     return np.c_[v2, np.full(len(v2), z)], f
 
 
-def _flat_building_mesh(mb: _MeshBuilder, b: Building) -> None:
+def _flat_building_mesh(b: Building) -> list[_Part]:
     fp = b.footprint
     bottom = b.base_z - WALL_DEPTH_M
     top = b.eave_z + b.parapet_height
-    for ring in [fp.exterior, *fp.interiors]:
-        mb.add(*_walls(_ring(ring.coords), bottom, top), M.FACADE, b.id)
+    # the outer walls run up to the parapet's top: one vertical face, no seam at the roof
+    parts = [_Part(*_walls(_ring(r.coords), bottom, top), M.FACADE, b.id) for r in [fp.exterior, *fp.interiors]]
+    roof = fp
     if b.parapet_height > 0:
-        inset = _largest_polygon(fp.buffer(-PARAPET_THICKNESS_M, join_style="mitre"))
-        inset = orient(inset, 1.0)
-        for band in getattr(fp.difference(inset), "geoms", [fp.difference(inset)]):
-            if isinstance(band, Polygon) and band.area > 0:
-                mb.add(*_cap(band, top), M.ROOF_OBJECT, b.id)
-        for ring in [inset.exterior, *inset.interiors]:
-            mb.add(*_walls(_ring(ring.coords)[::-1], b.eave_z, top), M.ROOF_OBJECT, b.id)
-        mb.add(*_cap(inset, b.eave_z), M.ROOF_FLAT, b.id)
-    else:
-        mb.add(*_cap(fp, b.eave_z), M.ROOF_FLAT, b.id)
+        roof = orient(_largest_polygon(fp.buffer(-PARAPET_THICKNESS_M, join_style="mitre")), 1.0)
+        band = fp.difference(roof)
+        parts += [_Part(*_cap(p, top), M.ROOF_OBJECT, b.id) for p in getattr(band, "geoms", [band])
+                  if isinstance(p, Polygon) and p.area > 0]
+        # the inner faces look onto the roof: the inset's rings, reversed
+        parts += [_Part(*_walls(_ring(r.coords)[::-1], b.eave_z, top), M.ROOF_OBJECT, b.id)
+                  for r in [roof.exterior, *roof.interiors]]
+    parts.append(_Part(*_cap(roof, b.eave_z), M.ROOF_FLAT, b.id))
     for poly, h in b.rooftop_objects:
-        mb.add(*_walls(_ring(poly.exterior.coords), b.eave_z, b.eave_z + h), M.ROOF_OBJECT, b.id)
-        mb.add(*_cap(poly, b.eave_z + h), M.ROOF_OBJECT, b.id)
+        parts.append(_Part(*_walls(_ring(poly.exterior.coords), b.eave_z, b.eave_z + h), M.ROOF_OBJECT, b.id))
+        parts.append(_Part(*_cap(poly, b.eave_z + h), M.ROOF_OBJECT, b.id))
+    return parts
 
 
-def _gable_building_mesh(mb: _MeshBuilder, b: Building) -> None:
+def _gable_building_mesh(b: Building) -> list[_Part]:
     c = _ring(b.footprint.exterior.coords)
     if np.hypot(*(c[1] - c[0])) < np.hypot(*(c[2] - c[1])):
         c = np.roll(c, -1, axis=0)
     # c0 -> c1 and c2 -> c3 are the long (eave) sides; gables rise over c1 -> c2 and c3 -> c0
-    bottom, eave, ridge = b.base_z - WALL_DEPTH_M, b.eave_z, b.roof_z
-    mb.add(*_walls(c, bottom, eave), M.FACADE, b.id)
-    r1, r0 = (c[1] + c[2]) / 2, (c[3] + c[0]) / 2
+    eave, ridge = b.eave_z, b.roof_z
+    r1, r0 = np.r_[(c[1] + c[2]) / 2, ridge], np.r_[(c[3] + c[0]) / 2, ridge]
     e = [np.r_[p, eave] for p in c]
-    gables = np.array([e[1], e[2], np.r_[r1, ridge], e[3], e[0], np.r_[r0, ridge]])
-    mb.add(gables, np.array([[0, 1, 2], [3, 4, 5]]), M.FACADE, b.id)
-    roof = np.array([e[0], e[1], np.r_[r1, ridge], np.r_[r0, ridge], e[2], e[3]])
-    mb.add(roof, np.array([[0, 1, 2], [0, 2, 3], [4, 5, 3], [4, 3, 2]]), M.ROOF_PITCHED, b.id)
+    return [_Part(*_walls(c, b.base_z - WALL_DEPTH_M, eave), M.FACADE, b.id),
+            _Part(np.array([e[1], e[2], r1, e[3], e[0], r0]), np.array([[0, 1, 2], [3, 4, 5]]), M.FACADE, b.id),
+            _Part(np.array([e[0], e[1], r1, r0, e[2], e[3]]), np.array([[0, 1, 2], [0, 2, 3], [4, 5, 3], [4, 3, 2]]),
+                  M.ROOF_PITCHED, b.id)]
 
 
 _HEX = np.c_[np.cos(np.arange(6) * math.pi / 3), np.sin(np.arange(6) * math.pi / 3)]
 
 
+@lru_cache(maxsize=1)
 def _unit_crown() -> tuple[np.ndarray, np.ndarray]:
     import trimesh
 
@@ -1151,23 +1178,16 @@ def _unit_crown() -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int64)
 
 
-_CROWN = None
-
-
-def _tree_mesh(mb: _MeshBuilder, t: Tree, seed: int) -> None:
-    global _CROWN
-    if _CROWN is None:
-        _CROWN = _unit_crown()
-    uv, uf = _CROWN
-    rng = _rng(seed, "tree-shape", t.id)
-    # radial jitter only: the crown stays star-shaped around its centre, so no
-    # triangle folds over another
-    k = rng.uniform(0.82, 1.18, len(uv))[:, None]
+def _tree_mesh(t: Tree, seed: int) -> list[_Part]:
+    uv, uf = _unit_crown()
+    # radial jitter only, inwards: the crown stays star-shaped (no folded triangles)
+    # and within its nominal radius, which the layout kept clear of walls
+    k = _rng(seed, "tree-shape", t.id).uniform(0.78, 1.0, len(uv))[:, None]
     centre = np.array([t.x, t.y, t.crown_z])
-    mb.add(centre + uv * k * np.array([t.crown_radius, t.crown_radius, t.crown_height]), uf, M.TREE_CROWN, t.id)
+    crown = centre + uv * k * np.array([t.crown_radius, t.crown_radius, t.crown_height])
     ring = np.array([t.x, t.y]) + _HEX * t.trunk_radius
     top = t.ground_z + t.trunk_height + 0.5 * t.crown_height
-    mb.add(*_walls(ring, t.ground_z - 0.3, top), M.TREE_TRUNK, t.id)
+    return [_Part(crown, uf, M.TREE_CROWN, t.id), _Part(*_walls(ring, t.ground_z - 0.3, top), M.TREE_TRUNK, t.id)]
 
 
 def _terrain_axis(lo: float, hi: float, step: float, rlo: float, rhi: float) -> np.ndarray:
@@ -1182,13 +1202,12 @@ def _terrain_axis(lo: float, hi: float, step: float, rlo: float, rhi: float) -> 
     return lo + np.arange(i0, i1 + 1) * d
 
 
-def _terrain_mesh(mb: _MeshBuilder, lay: CityLayout) -> None:
+def _terrain_mesh(lay: CityLayout) -> _Part:
     xmin, ymin, xmax, ymax = lay.extent
     if lay.bounds is None:
         region = lay.extent
     else:
-        boxes = [lay.bounds] + [b.cell_polygon.bounds for b in lay.blocks]
-        r = np.array(boxes)
+        r = np.array([lay.bounds] + [b.cell_polygon.bounds for b in lay.blocks])
         region = (max(xmin, r[:, 0].min()), max(ymin, r[:, 1].min()), min(xmax, r[:, 2].max()),
                   min(ymax, r[:, 3].max()))
     step = lay.spec.terrain_step_m
@@ -1200,21 +1219,17 @@ def _terrain_mesh(mb: _MeshBuilder, lay: CityLayout) -> None:
     i, j = np.meshgrid(np.arange(nx - 1), np.arange(len(ys) - 1))
     a = (j * nx + i).ravel()
     f = np.concatenate([np.c_[a, a + 1, a + nx + 1], np.c_[a, a + nx + 1, a + nx]])
-    mb.add(v, f, M.GROUND, -1)
+    return _Part(v, f, M.GROUND, -1)
 
 
 def city_mesh(lay: CityLayout) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(vertices, faces, face_material, face_object) of a layout."""
-    mb = _MeshBuilder()
-    _terrain_mesh(mb, lay)
+    parts = [_terrain_mesh(lay)]
     for b in lay.buildings:
-        if b.roof_type == "gable":
-            _gable_building_mesh(mb, b)
-        else:
-            _flat_building_mesh(mb, b)
+        parts += _gable_building_mesh(b) if b.roof_type == "gable" else _flat_building_mesh(b)
     for t in lay.trees:
-        _tree_mesh(mb, t, lay.seed)
-    return mb.arrays()
+        parts += _tree_mesh(t, lay.seed)
+    return _concat(parts)
 
 
 def build_city(spec: CitySpec, seed: int, bounds=None) -> CityModel:

@@ -33,13 +33,16 @@ DSM_GSD = 0.5
 class SceneSize:
     views: int
     drive_m: float
+    speed_mps: float
     video: VideoSpec
 
 
+# Video sizes are what the 10-minute budget for `medium` on 2 cores allows (~0.2 s
+# of ray casting per 480x300 frame); the rates are the real 30 fps.
 SIZES = {
-    "small": SceneSize(4, 260.0, VideoSpec(480, 300)),
-    "medium": SceneSize(8, 1000.0, VideoSpec(640, 400)),
-    "large": SceneSize(12, 2500.0, VideoSpec(640, 400)),
+    "small": SceneSize(4, 200.0, 10.0, VideoSpec(480, 300)),
+    "medium": SceneSize(8, 1000.0, 11.0, VideoSpec(512, 320)),
+    "large": SceneSize(12, 2500.0, 12.0, VideoSpec(512, 320)),
 }
 
 
@@ -177,7 +180,8 @@ def get_drive(scene: str, seed: int):
     w = get_world(scene, seed)
     rng = _seed(seed, "drive")
     centerline = street_graph_path(w.city, SIZES[scene].drive_m, rng)
-    return drive_along(centerline, w.city.terrain_height, rng, fps=SIZES[scene].video.fps)
+    size = SIZES[scene]
+    return drive_along(centerline, w.city.terrain_height, rng, fps=size.video.fps, speed_mps=size.speed_mps)
 
 
 def _write_video(ws: Workspace, executor: Executor, scene: str, seed: int, w) -> dict:

@@ -440,11 +440,12 @@ def _lerp4(c, a0, a1, a2, a3, b0, b1, b2, b3, t):
 def _ground(c, cls, x, y, seed, slab, cs, sn, detail):
     """Fills c (4,) with the ground colour; returns the brightness factor."""
     if cls == ROAD or cls == ROAD_MARKING:
-        k = 1.0 + 0.7 * _fbm2(x, y, seed + np.uint64(11), 0.8, 0.05, detail, 0.75) \
-            + 0.35 * _fbm2(x, y, seed + np.uint64(12), 12.0, 1.0, detail, 0.6)
+        # aggregate grain strongest at the finest scale, gentle wear at metres
+        k = 1.0 + 0.6 * _fbm2(x, y, seed + np.uint64(11), 0.2, 0.05, detail, 1.0) \
+            + 0.3 * _fbm2(x, y, seed + np.uint64(12), 12.0, 0.4, detail, 0.6)
         # resurfaced patches: darker, with the crisp edges corners are found on
-        if _fbm2(x, y, seed + np.uint64(13), 16.0, 2.0, detail, 0.5) > 0.42:
-            k *= 0.72
+        if _fbm2(x, y, seed + np.uint64(13), 16.0, 2.0, detail, 0.5) > 0.5:
+            k *= 0.8
         c[0], c[1], c[2], c[3] = 0.090, 0.088, 0.083, 0.100
         if cls == ROAD_MARKING:
             wear = _fbm2(x, y, seed + np.uint64(14), 2.0, 0.1, detail, 0.7)
@@ -510,20 +511,47 @@ def _wall_coords(edges, e0, e1, px, py, nx, ny):
 
 
 @njit(cache=True)
-def _facade(c, row, edges, px, py, pz, nx, ny, seed, detail):
-    wall, u, ln = _wall_coords(edges, np.int64(row[_B_E0]), np.int64(row[_B_E1]), px, py, nx, ny)
-    if wall < 0:
-        # not on the footprint (should not happen): a texture in world coordinates
-        ln = 0.0
-        u = -ny * px + nx * py
-    key = np.int64(row[_B_KEY])
-    bseed = seed ^ np.uint64(key * 2654435761)
-    v = pz - row[_B_BASE]
+def _shopfront(c, row, u, vr, wall, bseed, k):
+    """Ground storey of shops: a dark plinth, display windows in frames, a sign band."""
     sh = row[_B_STOREY]
-    ns = np.int64(row[_B_NSTOREY])
+    fm = row[_B_FRAME_M]
+    shop_w = 2.0 * row[_B_SPACING] + 1.0
+    si = math.floor(u / shop_w)
+    us = u - si * shop_w
+    hs = _rand(np.int64(si), 0, wall, bseed + np.uint64(3))
+    if vr < 0.35:
+        c[0], c[1], c[2], c[3] = 0.20, 0.20, 0.21, 0.22
+        return k
+    if vr > sh - 0.25:
+        return k
+    if vr > sh - 0.9:
+        if hs < 0.7:
+            q = 0.8 + 0.4 * hs
+            c[0], c[1], c[2], c[3] = (row[_B_SHOPCOL] * q, row[_B_SHOPCOL + 1] * q, row[_B_SHOPCOL + 2] * q,
+                                      row[_B_SHOPCOL + 3] * q)
+            return 1.0
+        return k
+    pane = 1.2 + 0.8 * hs
+    pu = us - math.floor(us / pane) * pane
+    if pu < fm * 1.5 or us < 0.3:
+        c[0], c[1], c[2], c[3] = row[_B_FRAME], row[_B_FRAME + 1], row[_B_FRAME + 2], row[_B_FRAME + 3]
+        return 1.0
+    # display windows: glass over a lit interior, a brightness per pane
+    q = _rand(np.int64(math.floor(us / pane)), np.int64(si), wall, bseed + np.uint64(4))
+    g = 0.07 + 0.18 * q + 0.05 * (vr / sh)
+    c[0], c[1], c[2], c[3] = g * 1.05, g, g * 0.9, g * 0.95
+    return 1.0
+
+
+@njit(cache=True)
+def _wall_texture(c, row, u, v, wall, bseed, detail):
+    """The bare wall (plaster, brick, concrete panels) with grime; returns the brightness."""
+    sh = row[_B_STOREY]
     style = np.int64(row[_B_STYLE])
     c[0], c[1], c[2], c[3] = row[_B_COL], row[_B_COL + 1], row[_B_COL + 2], row[_B_COL + 3]
-    k = 1.0 + 0.35 * _fbm2(u, v, bseed, 8.0, 0.05, detail, 0.62)
+    k = (1.0 + 0.2 * _fbm2(u, v, bseed, 8.0, 0.5, detail, 0.6)) \
+        * (1.0 + 0.25 * _fbm2(u, v, bseed + np.uint64(9), 0.4, 0.05, detail, 0.9))
+    # rain streaks: noise stretched down the wall
     streak = _fbm2(u * 3.0, v * 0.25, bseed + np.uint64(1), 4.0, 0.5, detail, 0.6)
     if streak > 0.0:
         k *= 1.0 - 0.45 * min(streak, 0.6)
@@ -537,71 +565,46 @@ def _facade(c, row, edges, px, py, pz, nx, ny, seed, detail):
             else:
                 k *= 0.82 + 0.36 * _rand(np.int64(col_i), np.int64(row_i), wall, bseed)
         else:
-            c[0], c[1], c[2], c[3] = 0.85 * c[0] + 0.069, 0.85 * c[1] + 0.066, 0.85 * c[2] + 0.062, 0.85 * c[3] + 0.072
+            # bricks and mortar below the sampling scale: their area-weighted mean
+            c[0], c[1], c[2], c[3] = (0.85 * c[0] + 0.069, 0.85 * c[1] + 0.066, 0.85 * c[2] + 0.062,
+                                      0.85 * c[3] + 0.072)
     elif style == CONCRETE:
-        pw = 3.0
-        iu = math.floor(u / pw)
+        iu = math.floor(u / 3.0)
         iv = math.floor(v / sh)
         k *= 0.92 + 0.16 * _rand(np.int64(iu), np.int64(iv), wall, bseed + np.uint64(2))
-        if detail < 0.02 and (u - iu * pw < 0.02 or v - iv * sh < 0.02):
+        if detail < 0.02 and (u - iu * 3.0 < 0.02 or v - iv * sh < 0.02):
             k *= 0.55
-    if v < 0.0:
-        return k * 0.55
-    if v >= ns * sh:
-        return k
-    r = np.int64(math.floor(v / sh))
-    vr = v - r * sh
-    fm = row[_B_FRAME_M]
-    if r == 0 and row[_B_SHOP] > 0.5:
-        shop_w = 2.0 * row[_B_SPACING] + 1.0
-        si = math.floor(u / shop_w)
-        us = u - si * shop_w
-        hs = _rand(np.int64(si), 0, wall, bseed + np.uint64(3))
-        if vr < 0.35:
-            c[0], c[1], c[2], c[3] = 0.20, 0.20, 0.21, 0.22
-            return k
-        if vr > sh - 0.9 and vr < sh - 0.25:
-            if hs < 0.7:
-                q = 0.8 + 0.4 * hs
-                c[0], c[1], c[2], c[3] = (row[_B_SHOPCOL] * q, row[_B_SHOPCOL + 1] * q, row[_B_SHOPCOL + 2] * q,
-                                          row[_B_SHOPCOL + 3] * q)
-                return 1.0
-            return k
-        if vr <= sh - 0.9:
-            pane = 1.2 + 0.8 * hs
-            pu = us - math.floor(us / pane) * pane
-            if pu < fm * 1.5 or us < 0.3:
-                c[0], c[1], c[2], c[3] = row[_B_FRAME], row[_B_FRAME + 1], row[_B_FRAME + 2], row[_B_FRAME + 3]
-                return 1.0
-            # display windows: glass over a lit interior, a brightness per pane
-            q = _rand(np.int64(math.floor(us / pane)), np.int64(si), wall, bseed + np.uint64(4))
-            g = 0.07 + 0.18 * q + 0.05 * (vr / sh)
-            c[0], c[1], c[2], c[3] = g * 1.05, g, g * 0.9, g * 0.95
-            return 1.0
-        return k
+    return k
+
+
+@njit(cache=True)
+def _window(c, row, u, ln, vr, r, wall, bseed, detail, k):
+    """Windows on the storey grid, centred on the wall, each with its own state.
+    Returns the brightness; leaves the wall colour in c between windows."""
+    style = np.int64(row[_B_STYLE])
     sp = row[_B_SPACING]
     ww = row[_B_WW]
     wh = row[_B_WH]
+    fm = row[_B_FRAME_M]
     if ln > 0.0:
         nwin = np.int64(math.floor((ln - 1.2) / sp))
         if nwin < 1 and ln > ww + 0.6:
             nwin = 1
         start = 0.5 * (ln - nwin * sp)
     else:
-        nwin = 1 << 40
-        start = -(1 << 39) * sp
+        nwin = np.int64(1) << 40
+        start = -float(np.int64(1) << 39) * sp
     ci = np.int64(math.floor((u - start) / sp))
     if ci < 0 or ci >= nwin:
         return k
     uc = u - start - (ci + 0.5) * sp
     vc = vr - row[_B_SILL] - 0.5 * wh
     if abs(uc) > 0.5 * ww or abs(vc) > 0.5 * wh:
-        # stone sill under each window
         if style != CURTAIN_WALL and abs(uc) < 0.5 * ww + 0.06 and -0.5 * wh - 0.07 < vc < -0.5 * wh:
-            c[0], c[1], c[2], c[3] = 0.55, 0.54, 0.51, 0.57
-            return k
+            c[0], c[1], c[2], c[3] = 0.55, 0.54, 0.51, 0.57      # stone sill
         return k
-    if abs(uc) > 0.5 * ww - fm or abs(vc) > 0.5 * wh - fm or (ww > 1.3 and style != CURTAIN_WALL and abs(uc) < 0.5 * fm):
+    mullion = ww > 1.3 and style != CURTAIN_WALL and abs(uc) < 0.5 * fm
+    if abs(uc) > 0.5 * ww - fm or abs(vc) > 0.5 * wh - fm or mullion:
         c[0], c[1], c[2], c[3] = row[_B_FRAME], row[_B_FRAME + 1], row[_B_FRAME + 2], row[_B_FRAME + 3]
         return 0.95 + 0.1 * _rand(ci, r, wall, bseed + np.uint64(5))
     q = _rand(ci, r, wall, bseed + np.uint64(6))
@@ -614,12 +617,35 @@ def _facade(c, row, edges, px, py, pz, nx, ny, seed, detail):
         if vc > level:
             b = 0.35 + 0.3 * _rand(ci, r, wall, bseed + np.uint64(8))
             if detail < 0.02 and (vc - level) - math.floor((vc - level) / 0.04) * 0.04 < 0.006:
-                b *= 0.7
+                b *= 0.7                                        # slats
             c[0], c[1], c[2], c[3] = b * 1.02, b, b * 0.92, b * 1.05
             return 1.0
     c[0], c[1], c[2], c[3] = row[_B_WIN], row[_B_WIN + 1], row[_B_WIN + 2], row[_B_WIN + 3]
-    # glass mirrors the sky above and the street below: brighter to the top, per-pane tint
-    return (0.7 + 0.6 * q2) * (1.0 + 0.5 * (vc / wh + 0.5)) * (1.0 + 0.08 * _fbm2(u, v, bseed, 2.0, 0.25, detail, 0.6))
+    # glass mirrors the sky above and the street below: brighter to the top, a tint per pane
+    return (0.7 + 0.6 * q2) * (1.0 + 0.5 * (vc / wh + 0.5)) * (1.0 + 0.08 * _fbm2(u, vr, bseed, 2.0, 0.25, detail,
+                                                                                   0.6))
+
+
+@njit(cache=True)
+def _facade(c, row, edges, px, py, pz, nx, ny, seed, detail):
+    wall, u, ln = _wall_coords(edges, np.int64(row[_B_E0]), np.int64(row[_B_E1]), px, py, nx, ny)
+    if wall < 0:
+        # off every footprint edge (a caller's point not on a wall): world-aligned texture
+        ln = 0.0
+        u = -ny * px + nx * py
+    bseed = seed ^ np.uint64(np.int64(row[_B_KEY]) * 2654435761)
+    v = pz - row[_B_BASE]
+    k = _wall_texture(c, row, u, v, wall, bseed, detail)
+    if v < 0.0:
+        return k * 0.55                                         # below ground: soil-stained
+    sh = row[_B_STOREY]
+    if v >= np.int64(row[_B_NSTOREY]) * sh:
+        return k                                                # parapet or gable: no windows
+    r = np.int64(math.floor(v / sh))
+    vr = v - r * sh
+    if r == 0 and row[_B_SHOP] > 0.5:
+        return _shopfront(c, row, u, vr, wall, bseed, k)
+    return _window(c, row, u, ln, vr, r, wall, bseed, detail, k)
 
 
 @njit(cache=True)

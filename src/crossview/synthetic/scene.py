@@ -67,11 +67,12 @@ class CitySpec:
     terrain_step_m: float = 2.0
     storeys: tuple[int, int] = (1, 20)
     storey_height_m: tuple[float, float] = (3.0, 3.5)
-    downtown_radius_m: float = 150.0         # blocks within it lean to mid- and high-rise
+    downtown_radius_m: float = 200.0         # blocks within it lean to mid- and high-rise
     park_fraction: float = 0.12
+    # shares of the parcels large enough for the shape (courtyards: mid- and high-rise only)
     l_shape_fraction: float = 0.25
-    courtyard_fraction: float = 0.12
-    pitched_roof_fraction: float = 0.35      # of the rectangular low-rise buildings
+    courtyard_fraction: float = 0.3
+    pitched_roof_fraction: float = 0.35      # of the low-rise buildings (rectangles only)
     parapet_fraction: float = 0.5            # of the flat roofs
     rooftop_object_fraction: float = 0.5     # of the flat roofs large enough for one
     setback_m: tuple[float, float] = (2.0, 6.0)
@@ -136,9 +137,9 @@ _PRESETS = {
     # CI runs the whole pipeline on `small`: blocks a little smaller than the city
     # range so that 180 m still holds a street network with loops (3 x 3 blocks).
     "small": CitySpec(extent_m=(180.0, 180.0), block_size_m=(40.0, 62.0), terrain_amplitude_m=4.0,
-                      terrain_wavelength_m=220.0, terrain_octaves=3, downtown_radius_m=70.0,
-                      street_omit_fraction=0.08),
+                      terrain_wavelength_m=220.0, terrain_octaves=3, downtown_radius_m=80.0,
+                      street_omit_fraction=0.08, park_fraction=0.06),
     "medium": CitySpec(),
     "large": CitySpec(extent_m=(2000.0, 2000.0), terrain_amplitude_m=12.0, terrain_wavelength_m=900.0,
-                      terrain_octaves=5, downtown_radius_m=450.0),
+                      terrain_octaves=5, downtown_radius_m=500.0),
 }
