@@ -24,7 +24,7 @@ import numpy as np
 import shapely
 from numba import njit
 from shapely import affinity
-from shapely.geometry import LineString, MultiPolygon, Polygon, box
+from shapely.geometry import Polygon, box
 from shapely.geometry.polygon import orient
 
 from crossview.synthetic import materials as M

@@ -3,10 +3,11 @@ at any surface point.
 
 The texture is procedural and evaluated where a ray lands, so it has no resolution:
 gradient noise from ~5 cm to ~10 m, plus the man-made structure a matcher locks on
-to (windows on a storey grid, bricks, paving slabs, roof tiles, lane markings). None
-of it is periodic: every window, slab, brick and tile draws its own variation from a
-hash of its integer cell, and the noise octaves are rotated against each other, so
-stereo and SfM cannot succeed by matching a repeated tile to the wrong copy.
+to (windows on a storey grid, bricks, paving slabs, roof tiles, lane markings). The
+grids repeat as real ones do, but nothing on them is a copy: every window, slab,
+brick and tile draws its own state from a hash of its integer cell, the noise has
+no lattice period, and its octaves are rotated against each other, so stereo and
+SfM cannot succeed by matching one repeated tile to the wrong copy.
 
 Spectra are plausible rather than measured: vegetation is dark in the visible and
 bright in NIR (NDVI > 0.5), everything built has NIR close to red (NDVI < 0.15).
@@ -75,7 +76,7 @@ def _built(r: float, g: float, b: float, nir_over_red: float = 1.08) -> Colour:
 def _jitter(rng: np.random.Generator, c: Colour, brightness: float = 0.12, hue: float = 0.04) -> Colour:
     k = rng.uniform(1 - brightness, 1 + brightness)
     r, g, b = (float(np.clip(v * k * rng.uniform(1 - hue, 1 + hue), 0.0, 0.95)) for v in c[:3])
-    return _built(r, g, b, c[3] / max(c[0], 1e-3) if c[0] > 0.02 else 1.08)
+    return _built(r, g, b, (c[3] - 0.01) / c[0] if c[0] > 0.02 else 1.08)
 
 
 _PLASTER = ((0.62, 0.60, 0.55), (0.56, 0.50, 0.40), (0.50, 0.38, 0.24), (0.40, 0.40, 0.39),
@@ -342,36 +343,33 @@ class _Tables:
 _TABLES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
+def _building_row(b, e0: int, e1: int) -> np.ndarray:
+    """One row of the building table, in the column order of the _B_* indices."""
+    f, r = b.facade, b.roof_material
+    row = np.array([b.base_z, b.storey_height, b.storeys, f.style, *f.colour,
+                    f.window_spacing_m, f.window_width_m, f.window_height_m, f.sill_m,
+                    *f.window_colour, *f.frame_colour, f.frame_m, f.lit_fraction, f.blind_fraction,
+                    float(f.shopfront), *f.shop_colour, r.finish, *r.colour, r.pattern_m,
+                    math.cos(b.orientation), math.sin(b.orientation), e0, e1, b.id % 1_000_003], np.float64)
+    assert len(row) == _B_NCOL
+    return row
+
+
 def _building_rows(buildings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sorted ids, table rows, footprint edges) of the buildings."""
     buildings = sorted(buildings, key=lambda b: b.id)
-    ids = np.array([b.id for b in buildings], np.int64)
-    rows = np.zeros((len(buildings), _B_NCOL))
-    edges = []
+    rows, edges = [], []
     n_edges = 0
-    for i, b in enumerate(buildings):
-        f, r = b.facade, b.roof_material
-        row = rows[i]
-        row[_B_BASE], row[_B_STOREY], row[_B_NSTOREY], row[_B_STYLE] = b.base_z, b.storey_height, b.storeys, f.style
-        row[_B_COL:_B_COL + 4] = f.colour
-        row[_B_SPACING], row[_B_WW], row[_B_WH], row[_B_SILL] = (f.window_spacing_m, f.window_width_m,
-                                                                 f.window_height_m, f.sill_m)
-        row[_B_WIN:_B_WIN + 4] = f.window_colour
-        row[_B_FRAME:_B_FRAME + 4] = f.frame_colour
-        row[_B_FRAME_M], row[_B_LIT], row[_B_BLIND], row[_B_SHOP] = f.frame_m, f.lit_fraction, f.blind_fraction, f.shopfront
-        row[_B_SHOPCOL:_B_SHOPCOL + 4] = f.shop_colour
-        row[_B_ROOF] = r.finish
-        row[_B_ROOFCOL:_B_ROOFCOL + 4] = r.colour
-        row[_B_PATTERN], row[_B_COS], row[_B_SIN] = r.pattern_m, math.cos(b.orientation), math.sin(b.orientation)
-        row[_B_KEY] = b.id % 1_000_003
+    for b in buildings:
         rings = [np.asarray(b.footprint.exterior.coords)] + [np.asarray(h.coords) for h in b.footprint.interiors]
-        row[_B_E0] = n_edges
-        for ring in rings:
-            e = np.c_[ring[:-1], ring[1:]]
-            edges.append(e)
-            n_edges += len(e)
-        row[_B_E1] = n_edges
+        e = np.concatenate([np.c_[ring[:-1, :2], ring[1:, :2]] for ring in rings])
+        rows.append(_building_row(b, n_edges, n_edges + len(e)))
+        edges.append(e)
+        n_edges += len(e)
+    ids = np.array([b.id for b in buildings], np.int64)
+    table = np.array(rows).reshape(-1, _B_NCOL)
     e = np.concatenate(edges) if edges else np.zeros((0, 4))
-    return ids, rows, np.ascontiguousarray(e, np.float64)
+    return ids, table, np.ascontiguousarray(e, np.float64)
 
 
 def _tables(model: CityModel) -> _Tables:
