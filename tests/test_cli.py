@@ -117,6 +117,23 @@ def test_unknown_stage_name(tmp_path):
     _assert_one_line_error(run_cli("run", ws, "--stages", "satelite", "--scheduler", "sync"), "satelite")
 
 
+def test_bench_of_an_unbuilt_stage_says_so():
+    from crossview.pipeline import STAGES
+
+    if STAGES["mesh"].built:
+        pytest.skip("mesh is built")
+    r = run_cli("bench", "mesh", "--scene", "small")
+    assert r.returncode == 2 and "stage not built: mesh" in r.stderr
+
+
+def test_synth_refuses_a_folder_with_other_inputs(tmp_path):
+    d = tmp_path / "inputs" / "satellite"
+    d.mkdir(parents=True)
+    write_rpc_tiff(d / "mine.tif", size=32)
+    r = run_cli("synth", tmp_path, "--scene", "small")
+    _assert_one_line_error(r, "already holds inputs")
+
+
 def test_unbuilt_verbs_say_so(tmp_path):
     from crossview.pipeline import STAGES
 
@@ -144,13 +161,3 @@ def test_check_reports_inputs_as_json(tmp_path):
     assert sat["acquisition"]["acquired"].startswith("2019-01-05T16:20")
     assert info["ground"]["videos"][0]["frames"] == 7 and info["ground"]["gps_fixes"] == 2
     assert _stage_dirs(ws) == []
-
-
-def test_demo_is_honest_about_what_exists(tmp_path):
-    r = run_cli("demo", tmp_path / "demo")
-    assert r.returncode == 0, r.stderr
-    from crossview.pipeline import STAGES
-
-    for name, spec in STAGES.items():
-        if not spec.built:
-            assert f"{name}" in r.stdout and "not built yet" in r.stdout

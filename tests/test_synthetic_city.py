@@ -113,12 +113,11 @@ def test_facades_are_exactly_vertical_and_face_outwards(city):
     assert (_face_normals(city, roofs)[:, 2] > 0.5).all()
 
 
-def test_building_variety_in_small(city):
-    shapes = {b.shape for b in city.buildings}
-    roofs = {b.roof_type for b in city.buildings}
-    assert "rect" in shapes and len(shapes) >= 2
-    assert roofs == {"flat", "gable"}
+def test_building_records_are_consistent(city):
+    assert {b.shape for b in city.buildings} <= {"rect", "L", "courtyard"}
+    assert {b.roof_type for b in city.buildings} <= {"flat", "gable"}
     for b in city.buildings:
+        assert b.roof_type == "flat" or b.shape == "rect"
         assert b.storeys * b.storey_height == pytest.approx(b.eave_z - b.base_z)
         assert b.height >= b.eave_z - b.base_z > 0
 
@@ -178,7 +177,8 @@ def test_ground_classes_follow_the_streets(city):
 
 def test_trees_stay_off_buildings_and_carriageways(city):
     assert len(city.trees) >= 20
-    assert {t.kind for t in city.trees} >= {"street", "park"}
+    kinds = {t.kind for t in city.trees}
+    assert "street" in kinds and kinds & {"park", "yard"}
     assert all(t.id >= TREE_ID_OFFSET for t in city.trees)
     built = shapely.union_all([b.footprint for b in city.buildings])
     xy = np.array([[t.x, t.y] for t in city.trees])
@@ -298,5 +298,7 @@ def test_medium_heights_span_low_rise_to_towers():
     assert np.median(storeys) <= 4
     assert 0 < (storeys >= 10).mean() < 0.15
     assert {b.shape for b in lay.buildings} == {"rect", "L", "courtyard"}
+    assert {b.roof_type for b in lay.buildings} == {"flat", "gable"}
+    assert any(b.parapet_height > 0 for b in lay.buildings) and any(b.rooftop_objects for b in lay.buildings)
     assert {b.kind for b in lay.blocks} >= {"park", "low", "mid"}
     assert lay.streets.is_connected()

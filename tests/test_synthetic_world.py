@@ -69,7 +69,10 @@ def test_satellite_pixels_agree_with_truth(synth_ws):
                   np.round(col[up]).astype(int).clip(0, dsm.shape[1] - 1)] - o[2]
     assert np.median(np.abs(zd - pts[up, 2])) < 0.05
     sub = type(hits)(hits.tri[keep], hits.t[keep], pts, hits.normals[keep])
-    expected = shade(w.caster, sub, w.albedo, Lighting(view.sun_grid, 1.0, 0.22), 4) @ PAN_WEIGHTS
+    import functools
+
+    albedo = functools.partial(w.albedo, min_feature_m=view.gsd_m)
+    expected = shade(w.caster, sub, albedo, Lighting(view.sun_grid, 1.0, 0.22), 4) @ PAN_WEIGHTS
     rpc = read_rpc(root / "inputs" / "satellite" / "view_00_PAN.tif")
     pan = read_raster(root / "inputs" / "satellite" / "view_00_PAN.tif", bands=1).data.astype(np.float64)
     lon, lat, h = w.frame.local_to_lonlath(pts)
@@ -99,7 +102,13 @@ def test_video_matches_its_truth(synth_ws):
     assert info.n_frames == len(t) == summary["video"]["frames"]
     assert (info.width, info.height) == (K.width, K.height)
     assert info.fps == pytest.approx(30.0) and K.k1 < -0.1 and K.p1 != 0
-    step = np.linalg.norm(np.diff(np.array([p.t for p in poses]), axis=0), axis=1)
+    from crossview.synthetic.materials import ROAD, ROAD_MARKING
+    from crossview.synthetic.world import get_world
+
+    c = np.array([p.t for p in poses])
+    on_road = np.isin(get_world(SCENE, SEED).city.ground_class(c[:, 0], c[:, 1]), (ROAD, ROAD_MARKING))
+    assert on_road.mean() > 0.97                  # the vehicle stays on the carriageway
+    step = np.linalg.norm(np.diff(c, axis=0), axis=1)
     assert 0.1 < np.median(step) < 0.5           # 3-15 m/s at 30 fps
     assert np.all(np.abs(np.diff(t) - 1 / 30) < 1e-6)
 
@@ -140,6 +149,21 @@ def test_check_sees_the_synthetic_inputs(synth_ws):
     assert all(0.28 < s["gsd_m"] < 0.55 for s in pans)
     assert all(2 <= s["off_nadir_deg"] <= 31 for s in pans)
     assert info["ground"]["videos"][0]["frames"] > 100 and info["ground"]["gps_fixes"] > 10
+
+
+def test_demo_runs_what_exists_and_names_the_rest(synth_ws):
+    """`crossview demo` on the already generated city (synth is then a no-op)."""
+    from conftest import run_cli
+    from crossview.pipeline import STAGES
+
+    root, _ = synth_ws
+    r = run_cli("demo", root, timeout=900)
+    assert r.returncode == 0, r.stderr
+    for name, spec in STAGES.items():
+        if not spec.built:
+            assert f"{name:<10} not built yet" in r.stdout
+    assert "report:" in r.stdout and (root / "evaluation" / "report.html").exists()
+    assert (root / "evaluation" / "metrics.json").exists()
 
 
 @pytest.mark.slow

@@ -220,11 +220,16 @@ def cmd_demo(args) -> int:
         print("The synthetic city generator is not built yet, so there is no input to run the pipeline on.\n"
               "Nothing was run and no output was faked. `crossview check WS` validates a workspace of your own.")
         return 0
-    ns = argparse.Namespace(workspace=args.dir, scene="small", seed=0, verb="synth")
-    synth.main(ns)
+    from crossview.config import ExecutorConfig
+    from crossview.executor import Executor
+
+    with Executor(None, ExecutorConfig()) as ex:
+        info = synth.generate(args.dir, "small", 0, ex)
+    print(f"synthetic city: {args.dir.resolve()} ({len(info['views'])} satellite images, "
+          f"{info['video']['frames']} video frames)")
     built = [n for n in PIPELINE_ORDER if status[n]]
     if not built:
-        print(f"Synthetic city written to {args.dir.resolve()}; no pipeline stage is built yet.")
+        print("no pipeline stage is built yet.")
         return 0
     rc = cmd_run(argparse.Namespace(workspace=args.dir, scheduler=None, force=False), stages=built)
     report = args.dir.resolve() / "evaluation" / "report.html"

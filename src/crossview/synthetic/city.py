@@ -653,10 +653,15 @@ def _block_groups(lat: _Lattice) -> dict[tuple[int, int], list[tuple[int, int]]]
 def _block_kind(spec: CitySpec, rng: np.random.Generator, polygon: Polygon, downtown: np.ndarray) -> str:
     park = rng.random() < spec.park_fraction
     level = rng.normal(0.0, 0.12)
-    if park or polygon.area < 400.0:
+    if polygon.area < 400.0:
         return "park"
     c = polygon.centroid
     r = math.hypot(c.x - downtown[0], c.y - downtown[1])
+    # the core is always built up, so every city has its towers
+    if r < 0.4 * spec.downtown_radius_m:
+        return "high"
+    if park:
+        return "park"
     level += max(0.0, 1.0 - r / spec.downtown_radius_m)
     return "high" if level > 0.5 else "mid" if level > 0.15 else "low"
 

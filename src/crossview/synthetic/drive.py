@@ -39,14 +39,30 @@ def _resample(poly: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([np.interp(grid, s, poly[:, 0]), np.interp(grid, s, poly[:, 1])], axis=1), grid
 
 
-def lane_path(centerline: np.ndarray, lane_offset_m: float) -> np.ndarray:
-    """The polyline shifted to the right of the travel direction, corners rounded."""
+def lane_path(centerline: np.ndarray, lane_offset_m: float,
+              is_road: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+    """The polyline shifted to the right of the travel direction, corners rounded.
+
+    With `is_road`, the offset is at most half the distance to the right kerb, so a
+    narrow street keeps the vehicle on its carriageway.
+    """
     c = np.asarray(centerline, np.float64)
     pts, _ = _resample(c, 1.0)
     tang = np.gradient(pts, axis=0)
     tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
     right = np.stack([tang[:, 1], -tang[:, 0]], axis=1)
-    return _chaikin(pts[::4] + right[::4] * lane_offset_m, 3)
+    offset = np.full(len(pts), lane_offset_m)
+    if is_road is not None:
+        probes = np.arange(0.25, 2 * lane_offset_m + 0.25, 0.25)
+        px = pts[:, None, :] + right[:, None, :] * probes[None, :, None]
+        road = is_road(px[..., 0].ravel(), px[..., 1].ravel()).reshape(len(pts), len(probes))
+        first_off = np.where(road.all(axis=1), len(probes), np.argmin(road, axis=1))
+        kerb = probes[np.clip(first_off, 0, len(probes) - 1)]
+        kerb[road.all(axis=1)] = 2 * lane_offset_m
+        from scipy.ndimage import minimum_filter1d, uniform_filter1d
+
+        offset = uniform_filter1d(np.minimum(lane_offset_m, 0.5 * minimum_filter1d(kerb, 9)), 9)
+    return _chaikin(pts[::4] + right[::4] * offset[::4, None], 3)
 
 
 def camera_rotation(forward: np.ndarray, pitch_down_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
@@ -66,8 +82,9 @@ def camera_rotation(forward: np.ndarray, pitch_down_deg: float = 0.0, roll_deg: 
 def drive_along(centerline: np.ndarray, height_fn: Callable[[np.ndarray, np.ndarray], np.ndarray],
                 rng: np.random.Generator, *, fps: float = 30.0, speed_mps: float = 9.0,
                 camera_height_m: float = 2.0, lane_offset_m: float = 2.5, pitch_down_deg: float = 3.0,
-                vibration_deg: float = 0.25) -> Drive:
-    path = lane_path(centerline, lane_offset_m)
+                vibration_deg: float = 0.25,
+                is_road: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> Drive:
+    path = lane_path(centerline, lane_offset_m, is_road)
     dense, s = _resample(path, 0.05)
     tang = np.gradient(dense, axis=0)
     heading = np.unwrap(np.arctan2(tang[:, 1], tang[:, 0]))

@@ -4,6 +4,7 @@ files. Satellite images, the truth DSM and the video frames are rendered in bloc
 as executor tasks; every worker rebuilds the world from (scene, seed)."""
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import time
@@ -65,7 +66,8 @@ def _sat_block(task: tuple[str, int, int, int, int]) -> tuple[np.ndarray, np.nda
     scene, seed, vi, r0, r1 = task
     w = get_world(scene, seed)
     view = get_views(scene, seed)[vi]
-    return render_view_rows(view, w.caster, w.albedo, _seed(seed, "sat-noise", vi, r0), r0, r1)
+    albedo = functools.partial(w.albedo, min_feature_m=view.gsd_m)
+    return render_view_rows(view, w.caster, albedo, _seed(seed, "sat-noise", vi, r0), r0, r1)
 
 
 def _dsm_block(task: tuple[str, int, np.ndarray, np.ndarray]) -> np.ndarray:
@@ -180,8 +182,14 @@ def get_drive(scene: str, seed: int):
     w = get_world(scene, seed)
     rng = _seed(seed, "drive")
     centerline = street_graph_path(w.city, SIZES[scene].drive_m, rng)
+    from crossview.synthetic.materials import ROAD, ROAD_MARKING
+
+    def is_road(x, y):
+        return np.isin(w.city.ground_class(x, y), (ROAD, ROAD_MARKING))
+
     size = SIZES[scene]
-    return drive_along(centerline, w.city.terrain_height, rng, fps=size.video.fps, speed_mps=size.speed_mps)
+    return drive_along(centerline, w.city.terrain_height, rng, fps=size.video.fps, speed_mps=size.speed_mps,
+                       is_road=is_road)
 
 
 def _write_video(ws: Workspace, executor: Executor, scene: str, seed: int, w) -> dict:

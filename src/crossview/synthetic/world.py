@@ -25,10 +25,14 @@ class World:
     caster: RayCaster
     frame: LocalFrame
 
-    def albedo(self, points: np.ndarray, normals: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    def albedo(self, points: np.ndarray, normals: np.ndarray, tri: np.ndarray, min_feature_m: float = 0.0
+               ) -> np.ndarray:
+        """Reflectance; `min_feature_m` averages out detail finer than a pixel's footprint
+        (a satellite pixel integrates its 0.3-0.5 m; a point sample would alias)."""
         from crossview.synthetic.materials import albedo
 
-        return albedo(self.city, points, normals, self.city.face_material[tri], self.city.face_object[tri])
+        return albedo(self.city, points, normals, self.city.face_material[tri], self.city.face_object[tri],
+                      min_feature_m=min_feature_m)
 
     @property
     def bounds(self) -> tuple[float, float, float, float, float, float]:
