@@ -26,9 +26,11 @@ from crossview.workspace import Workspace
 
 @dataclass(frozen=True)
 class DriftSpec:
-    yaw_deg_per_100m: float = 1.5      # systematic heading drift
-    yaw_walk_deg: float = 0.6          # random-walk part per 100 m
-    scale_per_100m: float = 0.01
+    """Drift accumulated over the whole path (the registration issue's bench: 3 deg, 3 %)."""
+
+    yaw_total_deg: float = 3.0         # systematic heading drift at the end of the path
+    yaw_walk_deg: float = 0.5          # random-walk part (std at the end of the path)
+    scale_total: float = 0.03
     noise_m: float = 0.03
 
 
@@ -91,11 +93,12 @@ def drift_poses(drive, spec: DriftSpec, rng: np.random.Generator) -> tuple[np.nd
     c = drive.centers
     step = np.r_[0, np.linalg.norm(np.diff(c, axis=0), axis=1)]
     s = np.cumsum(step)
-    walk = np.cumsum(rng.normal(0, 1, len(s)) * np.sqrt(step / 100.0)) * np.radians(spec.yaw_walk_deg)
+    frac = s / max(s[-1], 1e-9)
+    walk = np.cumsum(rng.normal(0, 1, len(s)) * np.sqrt(np.diff(np.r_[0, frac]))) * np.radians(spec.yaw_walk_deg)
     from scipy.ndimage import gaussian_filter1d
 
-    yaw = np.radians(spec.yaw_deg_per_100m) * s / 100.0 + gaussian_filter1d(walk, 15)
-    scale = 1.0 + spec.scale_per_100m * s / 100.0
+    yaw = np.radians(spec.yaw_total_deg) * frac + gaussian_filter1d(walk, 15)
+    scale = 1.0 + spec.scale_total * frac
     d = np.diff(c, axis=0)
     cy, sy = np.cos(yaw[:-1]), np.sin(yaw[:-1])
     rot = np.stack([cy * d[:, 0] - sy * d[:, 1], sy * d[:, 0] + cy * d[:, 1], d[:, 2]], axis=1) * scale[:-1, None]
