@@ -8,7 +8,7 @@ debugging, and jobs too small to be worth a cluster).
 from __future__ import annotations
 
 import logging
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 from crossview.config import ExecutorConfig
 from crossview.errors import InputError
@@ -52,6 +52,12 @@ class Executor:
             from dask.distributed import Client, LocalCluster
 
             if self.scheduler in (None, "", "local"):
+                import dask
+
+                # Dask makes glibc return freed memory at once (trim threshold 64 KiB); our
+                # tasks allocate and drop large arrays all the time, and that setting turned
+                # a third of their time into page faults.
+                dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": 1 << 28})
                 self._cluster = LocalCluster(
                     n_workers=self.cfg.n_workers,
                     threads_per_worker=self.cfg.threads_per_worker,
@@ -103,6 +109,37 @@ class Executor:
             for f in futures:
                 f.release()
         return results
+
+    def imap(self, fn: Callable[..., Any], items: Sequence[Any] | Iterable[Any], *, in_flight: int | None = None,
+             desc: str = "", unit: str = "task", **kwargs: Any) -> Iterator[Any]:
+        """Results of `fn` over `items`, yielded in order while later items still run.
+
+        At most `in_flight` tasks (default: 2 per worker) are submitted ahead of the
+        consumer, so a stream of large results (video frames) stays bounded in memory.
+        """
+        items = list(items)
+        if self.is_sync or not items:
+            for it in progress(items, desc=desc, unit=unit):
+                yield fn(it, **kwargs)
+            return
+        client = self.client
+        limit = in_flight or max(2, 2 * len(client.scheduler_info().get("workers", {})) or 2)
+        pending: list = []
+        nxt = 0
+        with progress(total=len(items), desc=desc, unit=unit) as bar:
+            try:
+                while nxt < len(items) or pending:
+                    while nxt < len(items) and len(pending) < limit:
+                        pending.append(client.submit(fn, items[nxt], pure=False, retries=self.cfg.retries,
+                                                     **kwargs))
+                        nxt += 1
+                    fut = pending.pop(0)
+                    yield fut.result()
+                    fut.release()
+                    bar.update(1)
+            finally:
+                for f in pending:
+                    f.cancel()
 
     def info(self) -> dict[str, Any]:
         if self.is_sync:

@@ -154,14 +154,17 @@ def generate(root: Path, scene: str, seed: int, executor: Executor) -> dict:
 
 
 def _render_full_views(executor: Executor, scene: str, seed: int, views):
-    """Yields (view index, pan, ms) with each view assembled from its row blocks."""
-    for vi, v in enumerate(views):
-        H = v.height
-        blocks = [(scene, seed, vi, r0, min(H, r0 + SAT_BLOCK_ROWS)) for r0 in range(0, H, SAT_BLOCK_ROWS)]
-        parts = executor.map(_sat_block, blocks, desc=f"satellite {v.name}", unit="block")
-        pan = np.concatenate([p for p, _ in parts], axis=0)
-        ms = np.concatenate([m for _, m in parts], axis=1)
-        yield vi, pan, ms
+    """Yields (view index, pan, ms), each view assembled from its row blocks; the blocks
+    of all views stream through the executor so workers never wait for the writer."""
+    blocks = [(scene, seed, vi, r0, min(v.height, r0 + SAT_BLOCK_ROWS))
+              for vi, v in enumerate(views) for r0 in range(0, v.height, SAT_BLOCK_ROWS)]
+    parts: list = []
+    for task, part in zip(blocks, executor.imap(_sat_block, blocks, desc="satellite", unit="block")):
+        parts.append(part)
+        vi, r1 = task[2], task[4]
+        if r1 == views[vi].height:
+            yield vi, np.concatenate([p for p, _ in parts], axis=0), np.concatenate([m for _, m in parts], axis=1)
+            parts = []
 
 
 def _truth_dsm(executor: Executor, scene: str, seed: int, w) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -198,30 +201,31 @@ def _write_video(ws: Workspace, executor: Executor, scene: str, seed: int, w) ->
 
     size = SIZES[scene]
     drive = get_drive(scene, seed)
-    gains = _exposure_gains(w, scene, seed, drive)
     n = len(drive.poses)
+    starts = range(0, n, FRAMES_PER_TASK)
+    lum = np.concatenate(list(executor.imap(
+        _preview_luminance, [(scene, seed, drive.poses[s:s + FRAMES_PER_TASK]) for s in starts],
+        desc="exposure", unit="chunk")))
+    expo = Exposure(_seed(seed, "exposure"))
+    gains = np.array([expo(v) for v in lum])
     chunks = [(scene, seed, list(range(s, min(n, s + FRAMES_PER_TASK))), drive.poses[s:s + FRAMES_PER_TASK],
-               gains[s:s + FRAMES_PER_TASK]) for s in range(0, n, FRAMES_PER_TASK)]
-    batch = max(2, 2 * executor.cfg.n_workers)
+               gains[s:s + FRAMES_PER_TASK]) for s in starts]
 
     def frames():
-        for b in range(0, len(chunks), batch):
-            for block in executor.map(_frame_block, chunks[b:b + batch], desc=f"video {b}/{len(chunks)}",
-                                      unit="chunk"):
-                yield from block
+        for block in executor.imap(_frame_block, chunks, desc="video", unit="chunk"):
+            yield from block
 
-    video_path = ws.ground_inputs / "video.mp4"
-    write_video(video_path, frames(), fps=size.video.fps)
+    write_video(ws.ground_inputs / "video.mp4", frames(), fps=size.video.fps)
     truth_io.write_drive_truth(ws, w, drive, size.video.intrinsics(), _seed(seed, "gps"))
     return {"frames": n, "length_m": round(drive.length_m, 1), "size": [size.video.width, size.video.height],
             "fps": size.video.fps}
 
 
-def _exposure_gains(w, scene: str, seed: int, drive) -> np.ndarray:
-    """Auto-exposure needs the brightness history, so it runs first, on a 1/8-size preview."""
-    spec = SIZES[scene].video
-    K = spec.intrinsics().scaled(1 / 8)
+def _preview_luminance(task) -> np.ndarray:
+    """Median radiance of each frame on a 1/8-size preview: what auto-exposure meters."""
+    scene, seed, poses = task
+    w = get_world(scene, seed)
+    K = SIZES[scene].video.intrinsics().scaled(1 / 8)
     rays = pixel_rays(K)
     light = _video_light(scene, seed)
-    expo = Exposure(_seed(seed, "exposure"))
-    return np.array([expo(render_frame(w.caster, w.albedo, light, rays, p, K)) for p in drive.poses])
+    return np.array([float(np.median(render_frame(w.caster, w.albedo, light, rays, p, K))) for p in poses])

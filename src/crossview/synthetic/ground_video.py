@@ -61,8 +61,8 @@ class Exposure:
     def __init__(self, rng: np.random.Generator, target: float = 0.42):
         self.rng, self.target, self.gain, self.drift = rng, target, None, 0.0
 
-    def __call__(self, rad: np.ndarray) -> float:
-        lum = float(np.median(rad)) + 1e-4
+    def __call__(self, median_radiance: float) -> float:
+        lum = float(median_radiance) + 1e-4
         want = self.target / lum
         self.gain = want if self.gain is None else self.gain * 0.9 + want * 0.1
         self.drift = 0.97 * self.drift + self.rng.normal(0, 0.01)
