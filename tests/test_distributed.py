@@ -110,6 +110,24 @@ def test_killed_worker_does_not_lose_the_map(cluster):
     assert out == [x * x for x in range(12)]
 
 
+def test_imap_streams_in_order_on_the_cluster(cluster):
+    from crossview.executor import Executor
+
+    addr, _, _ = cluster
+
+    def jittery(x):
+        import random
+        import time as _t
+
+        _t.sleep(random.random() * 0.05)
+        return x * 10
+
+    with Executor(addr) as ex:
+        assert list(ex.imap(jittery, range(15), in_flight=3)) == [x * 10 for x in range(15)]
+    with Executor("sync") as ex:
+        assert list(ex.imap(jittery, range(4))) == [0, 10, 20, 30]
+
+
 def test_unreachable_scheduler_is_exit_2(tmp_path):
     d = tmp_path / "ws" / "inputs" / "satellite"
     d.mkdir(parents=True)

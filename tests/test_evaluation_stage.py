@@ -41,6 +41,9 @@ def test_dsm_metrics_known_answer(tmp_path):
     page = (tmp_path / "evaluation" / "report.html").read_text()
     assert "data:image/png;base64," in page and 'src="http' not in page
     assert (tmp_path / "evaluation" / "figures" / "dsm_errors.png").exists()
+    rep = json.loads((tmp_path / "evaluation" / "report.json").read_text())
+    assert rep["stage"] == "evaluate" and rep["wall_time_s"] > 0 and "metrics" in rep["timings_s"]
+    assert "evaluate: done" in (tmp_path / "log.txt").read_text()     # the run log of the workspace
 
 
 def test_dsm_on_another_grid_is_resampled(tmp_path):

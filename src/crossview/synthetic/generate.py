@@ -20,7 +20,7 @@ from crossview.executor import Executor
 from crossview.synthetic.ground_video import Exposure, VideoSpec, pixel_rays, render_frame, to_bgr8, vignetting
 from crossview.synthetic.render import Lighting, sun_direction
 from crossview.synthetic.satellite_views import MS_FACTOR, SatelliteView, plan_views, render_view_rows
-from crossview.synthetic.world import SITE_LAT, SITE_LON, get_world
+from crossview.synthetic.world import SITE_LAT, SITE_LON, get_layout, scene_bounds, site_frame, world_for
 from crossview.workspace import Workspace
 
 log = logging.getLogger("crossview.synth")
@@ -55,31 +55,45 @@ def _seed(seed: int, purpose: str, *idx: int) -> np.random.Generator:
 
 @lru_cache(maxsize=2)
 def get_views(scene: str, seed: int) -> tuple[SatelliteView, ...]:
-    w = get_world(scene, seed)
-    return tuple(plan_views(SIZES[scene].views, _seed(seed, "views"), w.bounds, (SITE_LON, SITE_LAT),
-                            convergence_deg=w.frame.grid_convergence_deg()))
+    return tuple(plan_views(SIZES[scene].views, _seed(seed, "views"), scene_bounds(scene, seed),
+                            (SITE_LON, SITE_LAT), convergence_deg=site_frame().grid_convergence_deg()))
 
 
 # -- executor tasks (module level so Dask can pickle them by reference) ---------------
 
 def _sat_block(task: tuple[str, int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
     scene, seed, vi, r0, r1 = task
-    w = get_world(scene, seed)
     view = get_views(scene, seed)[vi]
+    w = world_for(scene, seed, _rows_footprint(view, r0, r1, scene_bounds(scene, seed)))
     albedo = functools.partial(w.albedo, min_feature_m=view.gsd_m)
     return render_view_rows(view, w.caster, albedo, _seed(seed, "sat-noise", vi, r0), r0, r1)
 
 
+def _rows_footprint(view: SatelliteView, r0: int, r1: int, bounds) -> tuple[float, float, float, float]:
+    """Ground box that rows [r0, r1) of a view can see, shadow casters included."""
+    zmin, zmax = bounds[4], bounds[5]
+    W = view.width
+    px = np.array([[c, r] for c in (0, W - 1) for r in (r0, r1 - 1)], float)
+    d = view.camera.ray_directions(px)
+    C = view.camera.center
+    pts = [C + d * ((C[2] - z) / -d[:, 2])[:, None] for z in (zmin, zmax)]
+    xy = np.vstack(pts)[:, :2]
+    sun = view.sun_grid
+    reach = (zmax - zmin) / max(sun[2], 0.1)          # a building this far towards the sun shades the rows
+    xy = np.vstack([xy, xy + sun[:2] / max(np.linalg.norm(sun[:2]), 1e-9) * reach])
+    return (xy[:, 0].min() - 5, xy[:, 1].min() - 5, xy[:, 0].max() + 5, xy[:, 1].max() + 5)
+
+
 def _dsm_block(task: tuple[str, int, np.ndarray, np.ndarray]) -> np.ndarray:
     scene, seed, xs, ys = task
-    w = get_world(scene, seed)
+    w = world_for(scene, seed, (xs.min() - 1, ys.min() - 1, xs.max() + 1, ys.max() + 1))
     X, Y = np.meshgrid(xs, ys)
     return w.caster.heights_from_above(X, Y)
 
 
 def _frame_block(task) -> list[np.ndarray]:
     scene, seed, indices, poses, gains = task
-    w = get_world(scene, seed)
+    w = world_for(scene, seed, _poses_box(poses))
     spec = SIZES[scene].video
     K = spec.intrinsics()
     rays = _rays(scene)
@@ -90,6 +104,15 @@ def _frame_block(task) -> list[np.ndarray]:
         rad = render_frame(w.caster, w.albedo, light, rays, pose, K)
         out.append(to_bgr8(rad, g, _seed(seed, "frame-noise", int(i)), vig))
     return out
+
+
+VIDEO_RANGE_M = 300.0     # what a frame shows of a tiled city; beyond it, haze hides the cut
+
+
+def _poses_box(poses) -> tuple[float, float, float, float]:
+    c = np.array([p.center for p in poses])
+    return (c[:, 0].min() - VIDEO_RANGE_M, c[:, 1].min() - VIDEO_RANGE_M,
+            c[:, 0].max() + VIDEO_RANGE_M, c[:, 1].max() + VIDEO_RANGE_M)
 
 
 @lru_cache(maxsize=2)
@@ -103,6 +126,33 @@ def _video_light(scene: str, seed: int) -> Lighting:
 
 
 # -- the generator -------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TruthWorld:
+    """What the writers of inputs and truth need in the main process: the frame, the
+    bounds, the layout; the full mesh only when the truth mesh is written."""
+
+    scene: str
+    seed: int
+
+    @property
+    def frame(self):
+        return site_frame()
+
+    @property
+    def bounds(self):
+        return scene_bounds(self.scene, self.seed)
+
+    @property
+    def city(self):
+        return get_layout(self.scene, self.seed)
+
+    def mesh(self):
+        from crossview.synthetic.city import city_mesh
+
+        v, f, _, _ = city_mesh(self.city)
+        return v, f
+
 
 def main(args) -> int:
     from crossview.config import ExecutorConfig
@@ -126,7 +176,7 @@ def generate(root: Path, scene: str, seed: int, executor: Executor) -> dict:
         raise InputError("folder already holds inputs of another world; use an empty folder", ws.root)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    w = get_world(scene, seed)
+    w = TruthWorld(scene, seed)
     timings["city_s"] = time.perf_counter() - t0
     from crossview.synthetic import truth as truth_io
 
@@ -168,7 +218,7 @@ def _render_full_views(executor: Executor, scene: str, seed: int, views):
 
 
 def _truth_dsm(executor: Executor, scene: str, seed: int, w) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    xmin, ymin, xmax, ymax = w.city.extent
+    xmin, ymin, xmax, ymax = w.bounds[:4]
     xs = np.arange(np.floor(xmin / DSM_GSD) * DSM_GSD + DSM_GSD / 2, xmax, DSM_GSD)
     ys = np.arange(np.ceil(ymax / DSM_GSD) * DSM_GSD - DSM_GSD / 2, ymin, -DSM_GSD)
     step = 256
@@ -182,16 +232,16 @@ def get_drive(scene: str, seed: int):
     from crossview.synthetic.city import street_graph_path
     from crossview.synthetic.drive import drive_along
 
-    w = get_world(scene, seed)
+    city = get_layout(scene, seed)
     rng = _seed(seed, "drive")
-    centerline = street_graph_path(w.city, SIZES[scene].drive_m, rng)
+    centerline = street_graph_path(city, SIZES[scene].drive_m, rng)
     from crossview.synthetic.materials import ROAD, ROAD_MARKING
 
     def is_road(x, y):
-        return np.isin(w.city.ground_class(x, y), (ROAD, ROAD_MARKING))
+        return np.isin(city.ground_class(x, y), (ROAD, ROAD_MARKING))
 
     size = SIZES[scene]
-    return drive_along(centerline, w.city.terrain_height, rng, fps=size.video.fps, speed_mps=size.speed_mps,
+    return drive_along(centerline, city.terrain_height, rng, fps=size.video.fps, speed_mps=size.speed_mps,
                        is_road=is_road)
 
 
@@ -224,7 +274,7 @@ def _write_video(ws: Workspace, executor: Executor, scene: str, seed: int, w) ->
 def _preview_luminance(task) -> np.ndarray:
     """Median radiance of each frame on a 1/8-size preview: what auto-exposure meters."""
     scene, seed, poses = task
-    w = get_world(scene, seed)
+    w = world_for(scene, seed, _poses_box(poses))
     K = SIZES[scene].video.intrinsics().scaled(1 / 8)
     rays = pixel_rays(K)
     light = _video_light(scene, seed)

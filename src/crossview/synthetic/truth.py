@@ -55,7 +55,8 @@ def write_truth_dsm(ws: Workspace, world, grid, gsd: float) -> dict:
 def write_truth_scene(ws: Workspace, world, views) -> None:
     from crossview.io.mesh import Mesh, write_mesh
 
-    write_mesh(ws.truth("mesh.ply"), Mesh(world.city.vertices, world.city.faces))
+    v, f = world.mesh()
+    write_mesh(ws.truth("mesh.ply"), Mesh(v, f))
     world.frame.save(ws.truth("frame.json"))
     write_json(ws.truth("satellite_views.json"), {"frame": world.frame.to_dict(),
                                                  "views": [v.to_dict() for v in views]})
