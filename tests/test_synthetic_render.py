@@ -91,3 +91,16 @@ def test_drive_keeps_right_lane_speed_and_height():
     fwd = d.poses[10].R[2]                                      # camera z in world
     assert fwd[0] > 0.99 and fwd[2] < 0                         # forward, slightly down
     assert d.length_m == pytest.approx(180, rel=0.08)
+
+
+def test_large_tiles_render_the_same_city():
+    """`large` is rendered tile by tile: two different tiles see the same surface where they overlap."""
+    from crossview.synthetic.world import TILE_M, world_for
+
+    a = world_for("large", 0, (0.0, 0.0, 10.0, 10.0))
+    b = world_for("large", 0, (-TILE_M + 1, -TILE_M + 1, 10.0, 10.0))
+    assert len(a.city.faces) < len(b.city.faces)
+    xs, ys = np.meshgrid(np.arange(5.0, TILE_M - 5, 1.7), np.arange(5.0, TILE_M - 5, 1.7))
+    za = a.caster.heights_from_above(xs, ys)
+    zb = b.caster.heights_from_above(xs, ys)
+    assert np.isfinite(za).all() and np.allclose(za, zb, atol=1e-6)

@@ -63,7 +63,7 @@ class Executor:
                     threads_per_worker=self.cfg.threads_per_worker,
                     memory_limit=self.cfg.memory_limit,
                     processes=True,
-                    dashboard_address=None,
+                    dashboard_address=":0",  # a free port: 8787 may be taken by another cluster
                     silence_logs=logging.ERROR,
                 )
                 self._client = Client(self._cluster)

@@ -1,0 +1,10 @@
+"""Visibility-based meshing of the fused cloud (seed 3.4.1).
+
+Points are merged (`prepare`), tetrahedralized (`delaunay`), rays from the ground
+cameras and vertical rays above the gridded satellite points are walked through
+the tetrahedra (`raywalk`) to give soft-visibility weights (`visibility`), the
+tetrahedra are labelled free / full by an s-t minimum cut (`mincut`) and the
+faces between the two labels form the surface (`surface`), which is cleaned
+(`cleanup`). `reconstruct.mesh_points` chains these on one tile; `tiles` splits a
+large scene into overlapping tiles run as executor tasks; `stage` is the I/O.
+"""
