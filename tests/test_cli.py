@@ -117,13 +117,19 @@ def test_unknown_stage_name(tmp_path):
     _assert_one_line_error(run_cli("run", ws, "--stages", "satelite", "--scheduler", "sync"), "satelite")
 
 
-def test_bench_of_an_unbuilt_stage_says_so():
+def _unbuilt_stage():
     from crossview.pipeline import STAGES
 
-    if STAGES["mesh"].built:
-        pytest.skip("mesh is built")
-    r = run_cli("bench", "mesh", "--scene", "small")
-    assert r.returncode == 2 and "stage not built: mesh" in r.stderr
+    name = next((n for n in ("texture", "ground", "satellite", "register", "mesh") if not STAGES[n].built), None)
+    if name is None:
+        pytest.skip("every stage is built")
+    return name
+
+
+def test_bench_of_an_unbuilt_stage_says_so():
+    name = _unbuilt_stage()
+    r = run_cli("bench", name, "--scene", "small")
+    assert r.returncode == 2 and f"stage not built: {name}" in r.stderr
 
 
 def test_synth_refuses_a_folder_with_other_inputs(tmp_path):
@@ -135,12 +141,8 @@ def test_synth_refuses_a_folder_with_other_inputs(tmp_path):
 
 
 def test_unbuilt_verbs_say_so(tmp_path):
-    from crossview.pipeline import STAGES
-
-    if STAGES["mesh"].built:
-        pytest.skip("mesh is built")
-    (tmp_path / "registration").mkdir()
-    r = run_cli("mesh", tmp_path, "--scheduler", "sync")
+    name = _unbuilt_stage()
+    r = run_cli(name, tmp_path, "--scheduler", "sync")
     assert r.returncode == 2 and "not built" in r.stderr
 
 

@@ -130,7 +130,9 @@ def _print_outcomes(result, ws) -> None:
             print(f"report:  {report}")
 
 
-def cmd_run(args, stages: list[str] | None = None, force: bool = False) -> int:
+def cmd_run(args, stages: list[str] | None = None, force: bool = False, strict: bool = True) -> int:
+    """Run stages; with `strict`, stages left undone (not built, or blocked by one that
+    is not) make the exit code 2. The demo is not strict: it runs what can run."""
     from crossview.executor import Executor
     from crossview.inputs import inspect_workspace
     from crossview.pipeline import STAGES, parse_stage_list, run_pipeline
@@ -151,7 +153,7 @@ def cmd_run(args, stages: list[str] | None = None, force: bool = False) -> int:
         blocked = [o.stage for o in result.outcomes if o.status in ("not built", "blocked")]
         if len(names) == 1 and blocked:
             raise StageNotBuilt(names[0])
-        return 0 if not blocked else 2
+        return 2 if blocked and strict else 0
     finally:
         detach(handler)
 
@@ -227,11 +229,11 @@ def cmd_demo(args) -> int:
         info = synth.generate(args.dir, "small", 0, ex)
     print(f"synthetic city: {args.dir.resolve()} ({len(info['views'])} satellite images, "
           f"{info['video']['frames']} video frames)")
-    built = [n for n in PIPELINE_ORDER if status[n]]
-    if not built:
+    if not any(status.values()):
         print("no pipeline stage is built yet.")
         return 0
-    rc = cmd_run(argparse.Namespace(workspace=args.dir, scheduler=None, force=False), stages=built)
+    rc = cmd_run(argparse.Namespace(workspace=args.dir, scheduler=None, force=False),
+                 stages=list(PIPELINE_ORDER), strict=False)
     report = args.dir.resolve() / "evaluation" / "report.html"
     print(f"report: {report}" if report.exists() else "no report yet: the evaluation stage is not built")
     return rc

@@ -71,7 +71,10 @@ def vertical_direction(normals: np.ndarray, tolerance_deg: float, *, prior: np.n
         fac = n[np.abs(n @ best) < sin_t]
         if len(fac) < 3:
             break
-        w, vecs = np.linalg.eigh(fac.T @ fac)
+        # A small pull towards the vote keeps the polish from sliding along a direction
+        # the façades leave free (a straight street has walls of one orientation only).
+        pull = 0.01 * len(fac) * (np.eye(3) - np.outer(best, best))
+        w, vecs = np.linalg.eigh(fac.T @ fac + pull)
         cand = vecs[:, 0]
         best = cand if cand @ best >= 0 else -cand
     if prior is not None and best @ prior < 0:
@@ -161,6 +164,17 @@ def camera_height_above_ground(ground_q: np.ndarray, cams_q: np.ndarray) -> floa
     return h
 
 
+def height_above_ground(q: np.ndarray, ground: np.ndarray, k: int = 8) -> np.ndarray:
+    """Height of each levelled point over the median of its k nearest (in plan) ground points."""
+    gq = q[ground]
+    if len(gq) == 0:
+        return np.full(len(q), np.nan)
+    k = int(min(k, len(gq)))
+    _, j = cKDTree(gq[:, :2]).query(q[:, :2], k=k, workers=-1)
+    z = gq[:, 2][j.reshape(len(q), -1)]
+    return q[:, 2] - np.median(z, axis=1)
+
+
 @dataclass(frozen=True)
 class GroundSegments:
     """Façade cells on the horizontal plane, grouped into building segments."""
@@ -182,10 +196,17 @@ class GroundSegments:
 
 def facade_segments(q: np.ndarray, normals_q: np.ndarray, *, tolerance_deg: float, grid_m: float,
                     min_points: int, angle_deg: float = 50.0, reach_m: float = 1.0,
-                    min_coherence: float = 0.5, min_cell_points: int = 2) -> GroundSegments:
+                    min_coherence: float = 0.5, min_cell_points: int = 2,
+                    height_above_ground: np.ndarray | None = None, wall_foot_m: float = 1.0,
+                    wall_top_m: float = 2.5, min_extent_m: float = 4.0) -> GroundSegments:
     """Points with horizontal normals, projected onto the plane, binned at `grid_m`;
     cells whose normals agree (façades, not foliage) are grown into segments; segments
     under `min_points` points are dropped.
+
+    With `height_above_ground` (per point) a cell must also reach down to within
+    `wall_foot_m` of the ground and up past `wall_top_m`: walls stand on the street,
+    while the camera-facing side of a tree crown floats above it (it would otherwise
+    make an arc of coherent façade-like cells) and cars are too low.
 
     q: levelled metric coordinates (z up); normals_q: normals in the same frame."""
     nz = np.abs(normals_q[:, 2])
@@ -211,13 +232,30 @@ def facade_segments(q: np.ndarray, normals_q: np.ndarray, *, tolerance_deg: floa
         coherence = np.hypot(cs, sn) / count
         half = 0.5 * np.arctan2(sn, cs)
     good = (count >= min_cell_points) & (coherence >= min_coherence)
+    if height_above_ground is not None:
+        hag = np.asarray(height_above_ground, np.float64)[idx]
+        lo_h = np.full(w * h, np.inf)
+        hi_h = np.full(w * h, -np.inf)
+        np.minimum.at(lo_h, flat, hag)
+        np.maximum.at(hi_h, flat, hag)
+        good &= (lo_h <= wall_foot_m) & (hi_h >= wall_top_m)
     occ = np.where(good, count, 0).reshape(h, w)
     nx, ny = np.cos(half).reshape(h, w), np.sin(half).reshape(h, w)
     lab = _region_grow(occ, nx, ny, np.cos(np.radians(angle_deg)), max(1, int(round(reach_m / grid_m))))
     cell_lab = lab.ravel()[flat]
     keep_pts = cell_lab >= 0
-    sizes = np.bincount(cell_lab[keep_pts], minlength=int(lab.max()) + 1)
-    big = np.flatnonzero(sizes >= min_points)
+    n_lab = int(lab.max()) + 1
+    sizes = np.bincount(cell_lab[keep_pts], minlength=n_lab)
+    lo_x = np.full(n_lab, np.inf)
+    hi_x = np.full(n_lab, -np.inf)
+    lo_y, hi_y = lo_x.copy(), hi_x.copy()
+    lp = cell_lab[keep_pts]
+    np.minimum.at(lo_x, lp, xy[keep_pts, 0])
+    np.maximum.at(hi_x, lp, xy[keep_pts, 0])
+    np.minimum.at(lo_y, lp, xy[keep_pts, 1])
+    np.maximum.at(hi_y, lp, xy[keep_pts, 1])
+    extent = np.hypot(hi_x - lo_x, hi_y - lo_y)
+    big = np.flatnonzero((sizes >= min_points) & (extent >= min_extent_m))
     remap = np.full(len(sizes), -1, np.int64)
     remap[big] = np.arange(len(big))
     seg_of_pt = np.where(keep_pts, remap[np.maximum(cell_lab, 0)], -1)

@@ -34,8 +34,8 @@ class DistanceMap:
     grows with y (flipped from the north-up raster so rotations keep their sign)."""
 
     dist: np.ndarray           # (H, W) float32
-    near_x: np.ndarray         # (H, W) float32 map x of the nearest boundary pixel centre
-    near_y: np.ndarray         # (H, W) float32
+    near_x: np.ndarray         # (H, W) float64 (map coordinates need it) x of the nearest boundary pixel centre
+    near_y: np.ndarray         # (H, W) float64
     x0: float                  # map x of the left edge
     y0: float                  # map y of the bottom edge
     gsd: float
@@ -54,8 +54,8 @@ def distance_map(boundary: np.ndarray, transform) -> DistanceMap:
     x0 = float(transform.c)
     y0 = float(transform.f) + float(transform.e) * boundary.shape[0]
     rows, cols = np.nonzero(up)
-    lut_x = np.zeros(labels.max() + 1, np.float32)
-    lut_y = np.zeros(labels.max() + 1, np.float32)
+    lut_x = np.zeros(labels.max() + 1, np.float64)
+    lut_y = np.zeros(labels.max() + 1, np.float64)
     lab = labels[rows, cols]
     lut_x[lab] = x0 + (cols + 0.5) * gsd
     lut_y[lab] = y0 + (rows + 0.5) * gsd
@@ -327,3 +327,35 @@ def _pack(rows: list[tuple]) -> Hypotheses:
     seg, tgt, th, t, cen, e, re = zip(*rows)
     return Hypotheses(np.array(seg, np.int64), np.array(tgt, np.int64), np.array(th), np.array(t), np.array(cen),
                       np.array(e), np.array(re))
+
+
+def refine_sim2(points: np.ndarray, T: Sim2, dm: DistanceMap, *, gate_m: float = 1.5, iters: int = 10,
+                with_scale: bool = False, scale_tolerance: float = 0.1) -> Sim2:
+    """Polish one transform by 2D ICP against the over-view boundary: nearest boundary
+    points from the distance transform's labels, a closed-form Sim2 (Umeyama) on the
+    pairs within the gate; the scale stays within 1 +- scale_tolerance of T's."""
+    from crossview.geometry.transforms import umeyama_2d
+
+    pts = np.asarray(points, np.float64)
+    h, w = dm.dist.shape
+    s0 = T.s
+    for _ in range(iters):
+        y = T(pts)
+        c = np.floor((y[:, 0] - dm.x0) / dm.gsd).astype(np.int64)
+        r = np.floor((y[:, 1] - dm.y0) / dm.gsd).astype(np.int64)
+        ok = (c >= 0) & (r >= 0) & (c < w) & (r < h)
+        ok[ok] &= dm.dist[r[ok], c[ok]] < gate_m
+        if ok.sum() < 3:
+            break
+        dst = np.stack([dm.near_x[r[ok], c[ok]], dm.near_y[r[ok], c[ok]]], axis=1)
+        new = umeyama_2d(pts[ok], dst, with_scale=with_scale)
+        if with_scale:
+            s = float(np.clip(new.s, s0 * (1 - scale_tolerance), s0 * (1 + scale_tolerance)))
+            new = Sim2(s, new.theta, dst.mean(0) - s * new.R @ pts[ok].mean(0))
+        else:
+            new = Sim2(s0, new.theta, dst.mean(0) - s0 * new.R @ pts[ok].mean(0))
+        step = np.abs(new(pts) - y).max()
+        T = new
+        if step < 1e-3:
+            break
+    return T

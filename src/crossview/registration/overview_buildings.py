@@ -83,6 +83,32 @@ def _fill_holes(m8: np.ndarray, max_hole_px: int) -> np.ndarray:
     return out
 
 
+def half_height_edges(mask: np.ndarray, tophat: np.ndarray, gsd: float, reach_m: float = 2.0) -> np.ndarray:
+    """Move each segment's edge to where the top-hat crosses half the segment's height.
+
+    The MVS DSM is a blurred step at a wall; a fixed height threshold puts the edge
+    on the low side of the blur for tall buildings, half the step height puts it
+    where the wall is (for a symmetric blur), which is what façades must meet."""
+    n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask
+    med = np.zeros(n)
+    flat = lab.ravel()
+    vals = tophat.ravel()
+    order = np.argsort(flat, kind="stable")
+    bounds = np.searchsorted(flat[order], np.arange(n + 1))
+    for k in range(1, n):
+        med[k] = np.median(vals[order[bounds[k]:bounds[k + 1]]])
+    # Grow each label into its neighbourhood so the half-height test can also push
+    # an edge outwards; ties between buildings go to the nearer one (the dilation order).
+    r = max(1, int(round(reach_m / gsd)))
+    grown = cv2.dilate(lab.astype(np.float32), _disk(2 * r + 1)).astype(np.int32)
+    grown = np.where(lab > 0, lab, grown)
+    out = (grown > 0) & (tophat > 0.5 * med[grown])
+    out8 = cv2.morphologyEx(out.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    return out8.astype(bool) & ((mask > 0) | cv2.dilate(mask.astype(np.uint8), _disk(2 * r + 1)).astype(bool))
+
+
 def segments_from_mask(mask: np.ndarray, transform) -> OverviewBuildings:
     """Connected components and their inner boundaries, in map coordinates."""
     a, c, e, f = float(transform.a), float(transform.c), float(transform.e), float(transform.f)
@@ -109,6 +135,7 @@ def extract_overview_buildings(dsm: np.ndarray, transform, *, tophat_size_m: flo
     gsd = abs(float(transform.a))
     th = white_tophat(dsm, gsd, tophat_size_m)
     mask = building_mask(th, min_height_m, gsd, min_area_m2, ndvi, ndvi_threshold)
+    mask = half_height_edges(mask, th, gsd)
     seg = segments_from_mask(mask, transform)
     return OverviewBuildings(seg.labels, seg.boundary, seg.boundary_xy, seg.boundary_label, seg.centroids,
                              seg.areas_m2, seg.bboxes, th)
