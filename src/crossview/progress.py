@@ -1,9 +1,12 @@
-"""One progress-bar helper so every long loop looks the same (tqdm on stderr).
+"""One progress helper so every long loop looks the same.
 
-Bars hide themselves when stderr is not a terminal unless CROSSVIEW_PROGRESS=1.
+On a terminal: a tqdm bar on stderr. Elsewhere (CI, a log file, a pipe): a plain
+log line at most every 15 s, so long work is never silent. CROSSVIEW_PROGRESS=0
+turns both off, =1 forces the bar.
 """
 from __future__ import annotations
 
+import logging
 import os
 import sys
 from typing import Iterable, TypeVar
@@ -11,15 +14,26 @@ from typing import Iterable, TypeVar
 from tqdm.auto import tqdm
 
 T = TypeVar("T")
+log = logging.getLogger("crossview.progress")
 
 
-def _enabled() -> bool:
-    flag = os.environ.get("CROSSVIEW_PROGRESS")
-    if flag is not None:
-        return flag not in ("0", "", "false", "no")
-    return sys.stderr.isatty()
+class _ToLog:
+    """A file-like sink turning tqdm's carriage-return updates into log lines."""
+
+    def write(self, s: str) -> None:
+        s = s.strip("\r\n ")
+        if s:
+            log.info(s)
+
+    def flush(self) -> None:
+        pass
 
 
 def progress(iterable: Iterable[T] | None = None, *, total: int | None = None, desc: str = "", unit: str = "it"):
-    return tqdm(iterable, total=total, desc=desc, unit=unit, disable=not _enabled(),
-                dynamic_ncols=True, leave=False, file=sys.stderr)
+    flag = os.environ.get("CROSSVIEW_PROGRESS")
+    if flag is not None and flag.lower() in ("0", "", "false", "no"):
+        return tqdm(iterable, total=total, disable=True)
+    if flag is not None or sys.stderr.isatty():
+        return tqdm(iterable, total=total, desc=desc, unit=unit, dynamic_ncols=True, leave=False, file=sys.stderr)
+    return tqdm(iterable, total=total, desc=desc, unit=unit, file=_ToLog(), mininterval=15.0, ncols=80,
+                ascii=True)

@@ -162,22 +162,24 @@ class SE3(Sim3):
         return -self.R.T @ self.t
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Sim3:
-    """Least-squares transform with dst ≈ s R src + t (Umeyama 1991)."""
-    src, dst = _as_points(src, 3), _as_points(dst, 3)
-    if src.shape != dst.shape or len(src) < 3:
-        raise ValueError("umeyama needs two (n >= 3, 3) arrays of equal shape")
+def _umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """dst ≈ s R src + t in any dimension (Umeyama 1991): (R, t, s)."""
+    if src.shape != dst.shape or len(src) < src.shape[1]:
+        raise ValueError("umeyama needs two (n >= d, d) arrays of equal shape")
     mu_s, mu_d = src.mean(0), dst.mean(0)
     xs, xd = src - mu_s, dst - mu_d
-    cov = xd.T @ xs / len(src)
-    U, D, Vt = np.linalg.svd(cov)
-    S = np.eye(3)
+    U, D, Vt = np.linalg.svd(xd.T @ xs / len(src))
+    S = np.eye(src.shape[1])
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2, 2] = -1
+        S[-1, -1] = -1
     R = U @ S @ Vt
-    var_s = (xs ** 2).sum() / len(src)
-    s = float(np.trace(np.diag(D) @ S) / var_s) if with_scale else 1.0
-    t = mu_d - s * R @ mu_s
+    s = float(np.trace(np.diag(D) @ S) / ((xs ** 2).sum() / len(src))) if with_scale else 1.0
+    return R, mu_d - s * R @ mu_s, s
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Sim3:
+    """Least-squares transform with dst ≈ s R src + t."""
+    R, t, s = _umeyama(_as_points(src, 3), _as_points(dst, 3), with_scale)
     return Sim3(R, t, s) if with_scale else SE3(R, t)
 
 
@@ -237,15 +239,5 @@ class Sim2:
 
 
 def umeyama_2d(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Sim2:
-    src, dst = _as_points(src, 2), _as_points(dst, 2)
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    xs, xd = src - mu_s, dst - mu_d
-    cov = xd.T @ xs / len(src)
-    U, D, Vt = np.linalg.svd(cov)
-    S = np.eye(2)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[1, 1] = -1
-    R = U @ S @ Vt
-    s = float(np.trace(np.diag(D) @ S) / ((xs ** 2).sum() / len(src))) if with_scale else 1.0
-    t = mu_d - s * R @ mu_s
+    R, t, s = _umeyama(_as_points(src, 2), _as_points(dst, 2), with_scale)
     return Sim2(s, float(np.arctan2(R[1, 0], R[0, 0])), t)

@@ -32,17 +32,32 @@ class Tetrahedralization:
     n_data: int             # points[:n_data] are data points
     box_min: np.ndarray
     box_max: np.ndarray
-    _delaunay: object       # scipy Delaunay, kept for point location
+    _delaunay: object       # scipy Delaunay (its `coplanar`: points left out as duplicates)
 
     def __len__(self) -> int:
         return self.tets.shape[0]
 
-    def locate(self, xyz: np.ndarray) -> np.ndarray:
-        """Tetrahedron containing each point, OUTSIDE when none."""
+    def vertex_cell(self) -> np.ndarray:
+        """One tetrahedron incident to each vertex (a start for walks near it)."""
+        out = np.zeros(self.points.shape[0], np.int64)
+        out[self.tets.ravel()] = np.repeat(np.arange(len(self)), 4)
+        return out
+
+    def locate(self, xyz: np.ndarray, near_vertex: np.ndarray | None = None) -> np.ndarray:
+        """Tetrahedron containing each point, OUTSIDE when none.
+
+        The walk starts at a cell of `near_vertex[i]` when given (cheap when the
+        point is close to that vertex); Qhull's own locator is far slower per point.
+        """
+        from crossview.mesh.raywalk import locate_points
+
         xyz = np.ascontiguousarray(xyz, np.float64).reshape(-1, 3)
         if xyz.shape[0] == 0:
             return np.zeros(0, np.int64)
-        return self._delaunay.find_simplex(xyz, bruteforce=False).astype(np.int64)
+        if near_vertex is None:
+            near_vertex = np.zeros(xyz.shape[0], np.int64)
+        starts = self.vertex_cell()[near_vertex]
+        return locate_points(self.points, self.tets, self.neighbors, xyz, starts, 10 * len(self) + 100)
 
 
 def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

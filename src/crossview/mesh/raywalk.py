@@ -144,3 +144,36 @@ def walk_cells(points, tets, neighbors, start, a, b, end_vertex, max_steps):
     ts = np.empty(max_steps)
     k = walk_one(points, tets, neighbors, start, a, b, end_vertex, max_steps, cells, ts)
     return cells[:k] // 5, ts[:k]
+
+
+@numba.njit(cache=True)
+def _locate_one(points, tets, neighbors, q, start, max_steps):
+    """Visibility walk: step across the face whose barycentric coordinate of q is
+    most negative until none is; that always ends in a Delaunay triangulation."""
+    lam = np.empty(4)
+    c = start
+    for _ in range(max_steps):
+        _bary(points, tets[c], q, lam)
+        worst = -1
+        worst_val = 0.0
+        for i in range(4):
+            if lam[i] < worst_val:
+                worst_val = lam[i]
+                worst = i
+        if worst < 0:
+            return c
+        nxt = neighbors[c, worst]
+        if nxt < 0:
+            return -1
+        c = nxt
+    return -1
+
+
+@numba.njit(cache=True, parallel=True)
+def locate_points(points, tets, neighbors, queries, starts, max_steps):
+    """Cell containing each query point, walking from starts[i] (a nearby cell); -1 outside."""
+    n = queries.shape[0]
+    out = np.empty(n, np.int64)
+    for i in numba.prange(n):
+        out[i] = _locate_one(points, tets, neighbors, queries[i], starts[i], max_steps)
+    return out

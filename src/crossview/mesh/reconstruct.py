@@ -12,7 +12,7 @@ from crossview.mesh.cleanup import clean_mesh
 from crossview.mesh.delaunay import tetrahedralize
 from crossview.mesh.mincut import min_cut
 from crossview.mesh.prepare import RayPoints
-from crossview.mesh.surface import cut_faces
+from crossview.mesh.surface import cut_faces, fill_nonmanifold
 from crossview.mesh.visibility import RayWeights, graph_weights
 
 
@@ -82,13 +82,16 @@ def mesh_points(points: RayPoints, centres: np.ndarray, params: MeshParams, spac
     with _timed(timings, "mincut"):
         inside, flow, n_edges = min_cut(tri.neighbors, w.face, w.source, w.sink)
     with _timed(timings, "surface"):
+        n_inside_cut = int(inside.sum())
+        inside = fill_nonmanifold(tri.tets, tri.neighbors, inside)
         faces = cut_faces(tri.tets, tri.neighbors, inside, tri.n_data)
     with _timed(timings, "cleanup"):
         v, f, used, clean_counts = clean_mesh(points.xyz, faces, params.max_edge_factor,
                                               params.min_component_faces, params.smoothing_iterations)
     counts = {"points": int(len(points)), "cells": int(len(tri)), "rays": w.n_rays,
               "rays_vertical": w.n_vertical, "rays_ended": w.rays_ended, "cells_visited": w.cells_visited,
-              "graph_nodes": int(len(tri)), "graph_edges": n_edges, "inside_cells": int(inside.sum()),
+              "graph_nodes": int(len(tri)), "graph_edges": n_edges, "inside_cells": n_inside_cut,
+              "filled_cells": int(inside.sum()) - n_inside_cut,
               "flow": flow, "faces": clean_counts}
     return TileMesh(v, f, used, counts, timings)
 

@@ -21,8 +21,9 @@ Two additions that the original leaves to the setup: a surface-area term on ever
 face, quality_lambda * area / spacing^2 in both directions (a minimal-surface
 regulariser in place of Labatut's circumsphere-angle quality term, which needs
 well-shaped tetrahedra that noisy satellite points do not give), and a weak
-free-space prior on cells touching the top of the virtual box, so that the few
-cells above the scene no ray crosses are not taken for matter.
+free-space prior (HULL_PRIOR * alpha_vis) on cells touching the virtual box, so
+that the unseen space between the data and the box is not taken for matter;
+any real evidence (one ray) outweighs it.
 
 Perspective rays go from a ground point to the centres of the cameras that see
 it. Satellite points are gridded with the highest point per cell kept
@@ -41,7 +42,7 @@ from crossview.mesh.delaunay import FACE_VERTICES, Tetrahedralization
 from crossview.mesh.prepare import RayPoints
 from crossview.mesh.raywalk import accumulate_rays
 
-TOP_PRIOR = 1e-3   # fraction of alpha_vis for the free-space prior on the box's top cells
+HULL_PRIOR = 1e-3   # fraction of alpha_vis: free-space prior of the cells touching the virtual box
 MAX_STEPS = 20000
 
 
@@ -92,10 +93,17 @@ def graph_weights(tri: Tetrahedralization, points: RayPoints, tri_index: np.ndar
                   w: RayWeights, spacing: float) -> GraphWeights:
     top_z = tri.box_max[2] - 1e-3 * (tri.box_max[2] - tri.box_min[2])
     origins, ends, weights = build_rays(points, tri_index, centres, top_z, w.alpha_vis, w.satellite_ray_weight)
-    cam_cells = tri.locate(centres) if len(centres) else np.zeros(0, np.int64)
     n_persp = points.vis_ids.size
+    if len(centres):
+        # Walk to each camera from a point that camera sees: a nearby start.
+        first_seen = np.full(len(centres), 0, np.int64)
+        owner = np.repeat(np.arange(len(points)), points.n_views)
+        first_seen[points.vis_ids[::-1]] = tri_index[owner[::-1]]
+        cam_cells = tri.locate(centres, first_seen)
+    else:
+        cam_cells = np.zeros(0, np.int64)
     starts = np.concatenate([cam_cells[points.vis_ids] if n_persp else np.zeros(0, np.int64),
-                             tri.locate(origins[n_persp:])]).astype(np.int64)
+                             tri.locate(origins[n_persp:], ends[n_persp:])]).astype(np.int64)
     face, src, visited, ended = accumulate_rays(tri.points, tri.tets, tri.neighbors, starts,
                                                 np.ascontiguousarray(origins), ends, weights,
                                                 float(w.sigma), MAX_STEPS, numba.get_num_threads())
@@ -103,12 +111,11 @@ def graph_weights(tri: Tetrahedralization, points: RayPoints, tri_index: np.ndar
     end_xyz = tri.points[ends]
     d = end_xyz - origins
     d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    behind = tri.locate(end_xyz + w.sigma * d)
+    behind = tri.locate(end_xyz + w.sigma * d, ends)
     ok = behind >= 0
     sink = np.bincount(behind[ok], weights[ok], minlength=len(tri))
     if w.quality_lambda > 0:
         face = face + (w.quality_lambda / spacing ** 2) * face_areas(tri)
-    top = (tri.tets >= tri.n_data).any(axis=1) & (tri.points[tri.tets, 2].max(axis=1) >= tri.box_max[2])
-    src = src + TOP_PRIOR * w.alpha_vis * top
+    src = src + HULL_PRIOR * w.alpha_vis * (tri.tets >= tri.n_data).any(axis=1)
     return GraphWeights(face, src, sink, int(len(ends)), int(len(ends) - n_persp), int(visited.sum()),
                         int(ended.sum()))

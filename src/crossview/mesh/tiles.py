@@ -1,0 +1,93 @@
+"""Overlapping xy tiles, each meshed as an executor task, stitched by vertex identity.
+
+A tile meshes every point within `overlap` of its core square, so the cut near
+the core's border sees the same rays and neighbours it would in one big
+triangulation; it keeps only the faces whose centroid lies in its core. Vertices
+are input points, so faces from neighbouring tiles share vertex ids and the
+stitched mesh needs no welding; only faces straddling a core border can differ
+between the two tiles, which the overlap makes rare.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from crossview.mesh.cleanup import clean_mesh
+from crossview.mesh.prepare import RayPoints
+from crossview.mesh.reconstruct import MeshParams, TileMesh, mesh_points
+
+
+@dataclass(frozen=True)
+class Tile:
+    index: int
+    core_lo: tuple[float, float]
+    core_hi: tuple[float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class TileTask:
+    tile: Tile
+    point_ids: np.ndarray      # rows of the full point set
+    points: RayPoints
+    centres: np.ndarray
+    params: MeshParams
+    spacing: float
+
+
+def plan_tiles(lo: np.ndarray, hi: np.ndarray, size: float) -> list[Tile]:
+    """Square-ish cores covering [lo, hi] in xy, at most `size` on a side."""
+    nx = max(1, int(np.ceil((hi[0] - lo[0]) / size)))
+    ny = max(1, int(np.ceil((hi[1] - lo[1]) / size)))
+    xs = np.linspace(lo[0], hi[0], nx + 1)
+    ys = np.linspace(lo[1], hi[1], ny + 1)
+    tiles = []
+    for i in range(nx):
+        for j in range(ny):
+            # Outer cores reach to infinity so no point falls outside every tile.
+            clo = (-np.inf if i == 0 else xs[i], -np.inf if j == 0 else ys[j])
+            chi = (np.inf if i == nx - 1 else xs[i + 1], np.inf if j == ny - 1 else ys[j + 1])
+            tiles.append(Tile(len(tiles), clo, chi))
+    return tiles
+
+
+def _in_box(xy: np.ndarray, lo, hi, pad: float) -> np.ndarray:
+    return ((xy[:, 0] >= lo[0] - pad) & (xy[:, 0] < hi[0] + pad) &
+            (xy[:, 1] >= lo[1] - pad) & (xy[:, 1] < hi[1] + pad))
+
+
+def tile_tasks(points: RayPoints, centres: np.ndarray, params: MeshParams, spacing: float,
+               size: float, overlap: float) -> list[TileTask]:
+    xy = points.xyz[:, :2]
+    tasks = []
+    for t in plan_tiles(xy.min(axis=0), xy.max(axis=0), size):
+        ids = np.flatnonzero(_in_box(xy, t.core_lo, t.core_hi, overlap))
+        if ids.size >= 4:
+            tasks.append(TileTask(t, ids, points.subset(ids), centres, params, spacing))
+    return tasks
+
+
+def run_tile(task: TileTask) -> TileMesh:
+    """Mesh one tile and keep the faces it owns, in global point ids (vertex_ids)."""
+    params = task.params
+    # Components and long edges are judged on the stitched mesh: a tile's cut-off border
+    # pieces would otherwise be dropped as "tiny" in both tiles.
+    local = mesh_points(task.points, task.centres,
+                        MeshParams(params.sigma, params.alpha_vis, params.satellite_ray_weight,
+                                   params.quality_lambda, np.inf, 0, 0), task.spacing)
+    f = local.faces
+    centroid = local.vertices[f].mean(axis=1)
+    own = _in_box(centroid[:, :2], task.tile.core_lo, task.tile.core_hi, 0.0)
+    gids = task.point_ids[local.vertex_ids]
+    return TileMesh(local.vertices, gids[f[own]], np.zeros(0, np.int64), local.counts, local.timings_s)
+
+
+def stitch(points: RayPoints, parts: list[TileMesh], params: MeshParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """Union of the tiles' faces (global ids), then the cleanup on the whole mesh."""
+    faces = np.concatenate([p.faces for p in parts]) if parts else np.zeros((0, 3), np.int64)
+    if len(faces):
+        key = np.sort(faces, axis=1)
+        _, first = np.unique(key, axis=0, return_index=True)
+        faces = faces[np.sort(first)]
+    return clean_mesh(points.xyz, faces, params.max_edge_factor, params.min_component_faces,
+                      params.smoothing_iterations)
