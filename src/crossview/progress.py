@@ -35,5 +35,6 @@ def progress(iterable: Iterable[T] | None = None, *, total: int | None = None, d
         return tqdm(iterable, total=total, disable=True)
     if flag is not None or sys.stderr.isatty():
         return tqdm(iterable, total=total, desc=desc, unit=unit, dynamic_ncols=True, leave=False, file=sys.stderr)
-    return tqdm(iterable, total=total, desc=desc, unit=unit, file=_ToLog(), mininterval=15.0, ncols=80,
-                ascii=True)
+    # delay: a short loop says nothing (and a one-line error stays one line)
+    return tqdm(iterable, total=total, desc=desc, unit=unit, file=_ToLog(), mininterval=15.0, delay=15.0,
+                ncols=80, ascii=True)
