@@ -64,3 +64,15 @@ def run_cli(*args, cwd=None, timeout=300, env=None):
     e = dict(os.environ, **(env or {}))
     return subprocess.run([str(exe), *map(str, args)], capture_output=True, text=True, cwd=cwd,
                           timeout=timeout, env=e, stdin=subprocess.DEVNULL)
+
+
+@pytest.fixture(scope="session")
+def synth_ws(tmp_path_factory):
+    """The small synthetic city (scene small, seed 0), generated once per test session."""
+    from crossview.executor import Executor
+    from crossview.synthetic.generate import generate
+
+    root = tmp_path_factory.mktemp("synth") / "ws"
+    with Executor(None) as ex:
+        summary = generate(root, "small", 0, ex)
+    return root, summary

@@ -31,8 +31,8 @@ def test_ground_sample_visibility_is_real(world_drive, sample):
     assert counts.min() >= 1 and np.mean(counts > 1) > 0.5        # most points seen by several cameras
     rng = np.random.default_rng(0)
     for i in rng.choice(len(c), 200, replace=False):
-        for fid in c.visibility.views_of(i):
-            px, depth = PinholeCamera(K, d.poses[fid]).project(c.xyz[i][None])
+        for image_id in c.visibility.views_of(i):
+            px, depth = PinholeCamera(K, d.poses[image_id - 1]).project(c.xyz[i][None])
             assert depth[0] > 0 and K.in_image(px)[0]
     # points lie on the truth surface
     down = w.caster.cast(c.xyz[:500] + c.normals[:500] * 0.05, -c.normals[:500].astype(float))
@@ -63,7 +63,7 @@ def test_distortion_hides_a_similarity_that_undoes_it(world_drive, sample):
 
     K = world_drive[2]
     i = 0
-    fid = sample.cloud.visibility.views_of(i)[0]
+    fid = sample.cloud.visibility.views_of(i)[0] - 1
     px_true, _ = PinholeCamera(K, d.poses[fid]).project(sample.cloud.xyz[i][None])
     px_dist, _ = PinholeCamera(K, poses[fid]).project(cloud.xyz[i][None])
     assert np.allclose(px_true, px_dist, atol=1e-6)

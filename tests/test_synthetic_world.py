@@ -11,16 +11,6 @@ from crossview.executor import Executor
 SCENE, SEED = "small", 0
 
 
-@pytest.fixture(scope="module")
-def synth_ws(tmp_path_factory):
-    from crossview.synthetic.generate import generate
-
-    root = tmp_path_factory.mktemp("synth") / "ws"
-    with Executor(None) as ex:
-        summary = generate(root, SCENE, SEED, ex)
-    return root, summary
-
-
 def test_layout_and_rpc_fit(synth_ws):
     from crossview.workspace import Workspace
 

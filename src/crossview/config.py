@@ -124,6 +124,12 @@ class RegistrationConfig(_Section):
     h_fraction: float = Field(0.01, gt=0, description="Eq. 4: h = boundary points / 100")
     pose_prior_sigma_m: float = Field(0.5, gt=0, description="pose-refinement BA prior")
     icp_baseline: bool = True
+    blend_sigma_m: float = Field(25.0, gt=0, description="arc-length scale of the per-camera transform blend")
+    anchor_max_shift_m: float = Field(3.0, gt=0, description="a segment disagreeing more with its neighbours is not an anchor")
+    terrain_max_tophat_m: float = Field(1.5, gt=0, description="DSM cells this close to the opened DSM (and off buildings) are terrain")
+    fusion_cell_m: float = Field(1.0, gt=0, description="voxel where ground points replace satellite points")
+    icp_max_distance_m: float = Field(5.0, gt=0, description="ICP baseline: initial correspondence gate")
+    icp_iterations: int = Field(30, ge=1, le=500)
 
 
 class MeshConfig(_Section):

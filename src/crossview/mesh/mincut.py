@@ -3,9 +3,7 @@
 The seed solves it with IBFS (Goldberg et al. 2011); PyMaxflow provides
 Boykov-Kolmogorov, which computes the same minimum cut (any max-flow algorithm
 does) with a different running time. Source = free space (outside), sink = full
-space (inside). A cell with no evidence either way ends on the sink side
-(Boykov-Kolmogorov labels source only what the source still reaches), which is
-what the unseen space below the ground and inside buildings should be.
+space (inside). The priors that decide cells without evidence are in `visibility`.
 """
 from __future__ import annotations
 

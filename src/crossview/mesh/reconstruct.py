@@ -83,7 +83,7 @@ def mesh_points(points: RayPoints, centres: np.ndarray, params: MeshParams, spac
         inside, flow, n_edges = min_cut(tri.neighbors, w.face, w.source, w.sink)
     with _timed(timings, "surface"):
         n_inside_cut = int(inside.sum())
-        inside = fill_nonmanifold(tri.tets, tri.neighbors, inside)
+        inside = fill_nonmanifold(tri.tets, tri.neighbors, inside, tri.n_data)
         faces = cut_faces(tri.tets, tri.neighbors, inside, tri.n_data)
     with _timed(timings, "cleanup"):
         v, f, used, clean_counts = clean_mesh(points.xyz, faces, params.max_edge_factor,

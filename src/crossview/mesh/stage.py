@@ -92,7 +92,9 @@ def run(ctx) -> None:
             check_points(points)
         except InputError as e:
             raise InputError(str(e), las_path) from None
-        spacing = grid_spacing(points.xyz[:, :2])
+        # The area term's unit: a satellite grid cell (the coarsest sampling), so it stays
+        # small next to one ray however dense the ground points are.
+        spacing = float(cell)
     params = MeshParams.from_config(cfg)
     tasks = tile_tasks(points, centres, params, spacing, cfg.tile_size_m, cfg.tile_overlap_m)
     with rep.phase("tiles"):

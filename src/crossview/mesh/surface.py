@@ -23,18 +23,22 @@ def nonmanifold_faces(tris: np.ndarray) -> np.ndarray:
     return (count[inv.reshape(-1, 3)] > 2).any(axis=1)
 
 
-def fill_nonmanifold(tets: np.ndarray, neighbors: np.ndarray, inside: np.ndarray, max_iter: int = 20) -> np.ndarray:
+def fill_nonmanifold(tets: np.ndarray, neighbors: np.ndarray, inside: np.ndarray, n_data: int,
+                     max_iter: int = 20) -> np.ndarray:
     """Relabel free cells that pinch the surface into a non-manifold edge as full.
 
     Where two full regions touch along an edge, the free cells wedged between them
     around that edge are small pockets the cut could not see into; filling them
     joins the two sheets into one manifold surface (dropping the faces instead would
-    leave holes). Free cells on the virtual hull are never filled.
+    leave holes). Cells touching a virtual box vertex are never filled: they are
+    the big cells of the open sky, and filling one would bury what is under it.
     """
     inside = inside.copy()
+    fillable = (tets < n_data).all(axis=1)
     for _ in range(max_iter):
         tris, _, out_cell = _cut(tets, neighbors, inside)
         bad = nonmanifold_faces(tris) & (out_cell != OUTSIDE)
+        bad &= fillable[np.maximum(out_cell, 0)]
         if not bad.any():
             break
         inside[np.unique(out_cell[bad])] = True

@@ -21,9 +21,13 @@ Two additions that the original leaves to the setup: a surface-area term on ever
 face, quality_lambda * area / spacing^2 in both directions (a minimal-surface
 regulariser in place of Labatut's circumsphere-angle quality term, which needs
 well-shaped tetrahedra that noisy satellite points do not give), and a weak
-free-space prior (HULL_PRIOR * alpha_vis) on cells touching the virtual box, so
-that the unseen space between the data and the box is not taken for matter;
-any real evidence (one ray) outweighs it.
+free-space prior (SKY_PRIOR * alpha_vis) on cells touching the top corners of
+the virtual box, so that the unseen sky no ray crosses is not taken for matter;
+any real evidence (one ray) outweighs it. Every other cell gets a weaker
+full-space prior (UNSEEN_PRIOR * alpha_vis), so unseen cells end up full: below
+the ground every second cell under the surface would otherwise be free (and the
+surface holed), since the full-space evidence behind a point lands in only one of
+the cells under it, and the max-flow leaves unconstrained cells on the source side.
 
 Perspective rays go from a ground point to the centres of the cameras that see
 it. Satellite points are gridded with the highest point per cell kept
@@ -42,7 +46,8 @@ from crossview.mesh.delaunay import FACE_VERTICES, Tetrahedralization
 from crossview.mesh.prepare import RayPoints
 from crossview.mesh.raywalk import accumulate_rays
 
-HULL_PRIOR = 1e-3   # fraction of alpha_vis: free-space prior of the cells touching the virtual box
+SKY_PRIOR = 1e-3     # fraction of alpha_vis: free-space prior of the cells touching the box's top corners
+UNSEEN_PRIOR = 1e-4  # fraction of alpha_vis: full-space prior of every cell
 MAX_STEPS = 20000
 
 
@@ -116,6 +121,8 @@ def graph_weights(tri: Tetrahedralization, points: RayPoints, tri_index: np.ndar
     sink = np.bincount(behind[ok], weights[ok], minlength=len(tri))
     if w.quality_lambda > 0:
         face = face + (w.quality_lambda / spacing ** 2) * face_areas(tri)
-    src = src + HULL_PRIOR * w.alpha_vis * (tri.tets >= tri.n_data).any(axis=1)
+    top_corner = (tri.tets >= tri.n_data) & (tri.points[tri.tets, 2] >= tri.box_max[2])
+    src = src + SKY_PRIOR * w.alpha_vis * top_corner.any(axis=1)
+    sink = sink + UNSEEN_PRIOR * w.alpha_vis
     return GraphWeights(face, src, sink, int(len(ends)), int(len(ends) - n_persp), int(visited.sum()),
                         int(ended.sum()))

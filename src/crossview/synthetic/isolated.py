@@ -36,8 +36,8 @@ class DriftSpec:
 
 @dataclass(frozen=True)
 class GroundSample:
-    cloud: PointCloud                  # true positions, local frame of the truth
-    keyframes: np.ndarray              # frame indices of the cameras (visibility ids are these)
+    cloud: PointCloud                  # true positions, local frame of the truth; visibility: image ids
+    keyframes: np.ndarray              # frame indices of the cameras (their image ids are these + 1)
     point_frame: np.ndarray            # (n,) the keyframe that sampled each point
 
 
@@ -60,7 +60,8 @@ def sample_ground_cloud(world, drive, K: Intrinsics, *, every: int = 10, px_step
         ok = h.hit & (h.t < max_range_m)
         xyz.append(h.points[ok]); nrm.append(h.normals[ok]); tri.append(h.tri[ok]); src.append(np.full(ok.sum(), k))
     xyz, nrm, tri, src = (np.concatenate(a) for a in (xyz, nrm, tri, src))
-    vis_lists: list[list[int]] = [[int(kf[k])] for k in src]
+    # visibility lists hold COLMAP image ids, which are frame index + 1 (see _cameras_model)
+    vis_lists: list[list[int]] = [[int(kf[k]) + 1] for k in src]
     for off in range(-neighbours, neighbours + 1):
         if off == 0:
             continue
@@ -81,7 +82,7 @@ def sample_ground_cloud(world, drive, K: Intrinsics, *, every: int = 10, px_step
             h = world.caster.cast(np.broadcast_to(c, v.shape).copy(), v / dist[:, None])
             seen = h.hit & (np.abs(h.t - dist) < 0.02 * dist + 0.05)
             for i in sel[seen]:
-                vis_lists[i].append(int(kf[j]))
+                vis_lists[i].append(int(kf[j]) + 1)
     rgb = np.clip(world.albedo(xyz, nrm, tri)[:, :3] * 255 * 1.2, 0, 255).astype(np.uint8)
     cloud = PointCloud(xyz, rgb, nrm.astype(np.float32), np.full(len(xyz), SOURCE_GROUND, np.uint8),
                        Visibility.from_lists([sorted(set(v)) for v in vis_lists]))
@@ -180,6 +181,8 @@ def satellite_from_truth(ws: Workspace, world, rng: np.random.Generator, *, gsd:
 
 
 def _cameras_model(folder, K: Intrinsics, drive, frame_ids, poses_world: list[SE3]):
+    """COLMAP model of the given frames: image id = frame index + 1 (COLMAP counts from
+    1), name frame_NNNNNN.png with the 0-based video frame index."""
     from crossview.io.colmap import ColmapImage, write_colmap_model
 
     images = [ColmapImage(int(i) + 1, 1, f"frame_{int(i):06d}.png", poses_world[int(i)]) for i in frame_ids]
@@ -220,7 +223,9 @@ def fused_for_meshing(ws: Workspace, world, drive, K: Intrinsics, rng: np.random
     X, Y = truth.transform @ (cols.ravel() + 0.5, rows.ravel() + 0.5)
     ok = np.isfinite(z.ravel())
     sat_xyz = np.stack([X, Y, z.ravel() + rng.normal(0, sat_noise_m, z.size)], axis=1)[ok]
-    sat = PointCloud(sat_xyz, np.full((len(sat_xyz), 3), 128, np.uint8), None,
+    # satellite points carry no cameras (they get vertical rays) and an upward normal
+    up = np.tile(np.array([0, 0, 1], np.float32), (len(sat_xyz), 1))
+    sat = PointCloud(sat_xyz, np.full((len(sat_xyz), 3), 128, np.uint8), up,
                      np.full(len(sat_xyz), SOURCE_SATELLITE, np.uint8), Visibility.from_lists([[]] * len(sat_xyz)))
     sample = sample_ground_cloud(world, drive, K)
     g = sample.cloud

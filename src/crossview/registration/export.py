@@ -1,0 +1,111 @@
+"""What the registration stage writes besides clouds and trajectories: the UTM
+camera model, the building GeoJSONs (WGS84 lon/lat, RFC 7946) and transforms.json."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from crossview.geometry.transforms import SE3, Sim2, Sim3
+from crossview.io.atomic import write_json
+
+
+def _cw_under(p: SE3, S: Sim3) -> SE3:
+    C = S.apply(p.center[None])[0]
+    R = p.R @ S.R.T
+    return SE3(R, -R @ C)
+
+
+def write_cameras(folder: Path, model, image_sims: dict[int, Sim3], refined: dict[int, SE3] | None) -> Path:
+    """ground/sparse moved to UTM: each image by its own transform (or its refined pose),
+    each 3D point with the first image observing it, observations kept."""
+    from crossview.io.colmap import ColmapImage, PointTracks, write_colmap_model
+
+    images = []
+    for im in model.images:
+        if im.image_id not in image_sims:
+            continue
+        pose = refined[im.image_id] if refined and im.image_id in refined else _cw_under(im.pose,
+                                                                                        image_sims[im.image_id])
+        images.append(ColmapImage(im.image_id, im.camera_id, im.name, pose, im.keypoints, im.point3D_ids))
+    points = None
+    if model.points is not None and len(model.points):
+        xyz = model.points.xyz.copy()
+        for k, track in enumerate(model.points.tracks):
+            ids = [i for i in track[:, 0].tolist() if i in image_sims]
+            if ids:
+                xyz[k] = image_sims[min(ids)].apply(xyz[k][None])[0]
+        points = PointTracks(xyz, model.points.rgb, model.points.error, model.points.tracks, model.points.ids)
+    return write_colmap_model(folder, model.cameras, images, points)
+
+
+def _lonlat(xy: np.ndarray, epsg: int) -> np.ndarray:
+    from crossview.geometry.geodesy import utm_to_lonlat
+
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    lon, lat = utm_to_lonlat(xy[:, 0], xy[:, 1], epsg)
+    return np.round(np.stack([lon, lat], axis=1), 9)
+
+
+def write_overview_geojson(path: Path, over, transform, epsg: int) -> Path:
+    from crossview.registration.overview_buildings import footprint_polygons
+
+    feats = []
+    for k, ring in footprint_polygons(over.labels, transform):
+        ll = _lonlat(np.array(ring), epsg)
+        # RFC 7946 3.1.6: exterior rings counter-clockwise.
+        area = 0.5 * np.sum(ll[:-1, 0] * ll[1:, 1] - ll[1:, 0] * ll[:-1, 1])
+        if area < 0:
+            ll = ll[::-1]
+        feats.append({"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ll.tolist()]},
+                      "properties": {"segment": int(k), "area_m2": float(over.areas_m2[k - 1])}})
+    return write_json(path, {"type": "FeatureCollection", "features": feats})
+
+
+def write_ground_geojson(path: Path, boundaries: list[np.ndarray], chosen: dict[int, Sim2], matched: list[int],
+                         epsg: int) -> Path:
+    """Registered façade footprints (the boundary cells), one MultiPoint per segment."""
+    feats = []
+    for i in matched:
+        ll = _lonlat(chosen[i](boundaries[i]), epsg)
+        feats.append({"type": "Feature", "geometry": {"type": "MultiPoint", "coordinates": ll.tolist()},
+                      "properties": {"segment": int(i), "cells": int(len(boundaries[i]))}})
+    return write_json(path, {"type": "FeatureCollection", "features": feats})
+
+
+def transforms_document(lf, seg, boundaries, hyp, searched, mrf, chosen, errors, matched, anchor_s, anchor_seg,
+                        anchor_keep, vfit, scale_source: str, stats, sigma_m: float) -> dict:
+    """Everything needed to redo the mapping: levelled frame, segments, hypotheses,
+    the MRF's choice and the refined per-segment Sim2 with its vertical offset."""
+    anchor_of = {int(i): (float(s), bool(k)) for i, s, k in zip(anchor_seg, anchor_s, anchor_keep)}
+    node_of = {int(i): n for n, i in enumerate(searched)}
+    segs = []
+    for i in range(seg.count):
+        entry = {"id": i, "centroid_levelled": seg.centroids[i].tolist(), "points": int(seg.point_counts[i]),
+                 "boundary_cells": int(len(boundaries[i])), "hypotheses": int((hyp.segment == i).sum()),
+                 "matched": i in matched}
+        if i in chosen:
+            T = chosen[i]
+            s_arc, is_anchor = anchor_of.get(i, (None, False))
+            dz = None
+            if s_arc is not None and len(vfit.samples_s):
+                from crossview.registration.trajectory_warp import smooth_along
+
+                dz = float(smooth_along(np.array([s_arc]), vfit.samples_s, vfit.samples_dz,
+                                        np.ones(len(vfit.samples_s)), sigma_m)[0])
+            entry.update(label=int(mrf.assign[node_of[i]]), sim2=T.to_dict(), scale=T.s,
+                         vertical_offset_m=dz, mean_error_m=errors[i], arc_length_m=s_arc, anchor=is_anchor)
+        segs.append(entry)
+    return {
+        "level_frame": {"origin": lf.origin.tolist(), "B": lf.B.tolist(), "scale": lf.scale,
+                        "scale_source": scale_source, "sim3": lf.sim3().to_dict()},
+        "convention": "map_xy = s R(theta) levelled_xy + t; map_z = s levelled_z + vertical_offset; "
+                      "levelled = level_frame.sim3(ground)",
+        "search": {"evaluated": stats.evaluated, "seconds": stats.seconds, "per_second": stats.per_second},
+        "mrf": {"energy": mrf.energy, "h": mrf.h},
+        "segments": segs,
+        "hypotheses": [{"segment": int(hyp.segment[k]), "target": int(hyp.target[k]),
+                        "theta_rad": float(hyp.theta[k]), "t": hyp.t[k].tolist(),
+                        "error_m": float(hyp.error_m[k]), "radius_error_m": float(hyp.radius_error_m[k])}
+                       for k in range(len(hyp))],
+    }

@@ -1,0 +1,62 @@
+"""Fusion of the satellite and the registered ground clouds (seed 3.3.4, Figure 9).
+
+Where both sources have points in one cell, the ground-view points stay and the
+satellite ones go: the ground points are centimetre-sampled, the satellite ones
+carry the DSM's half-metre grid and its blur. Cells are 3D voxels, not plan
+cells: a façade under a roof edge must not delete the roof the satellite saw.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from crossview.io.pointcloud import SOURCE_GROUND, SOURCE_SATELLITE, PointCloud, Visibility
+
+
+def _voxel_keys(xyz: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
+    ijk = np.floor((xyz - origin) / cell).astype(np.int64)
+    # 21 bits per axis: 2 million cells of any size along each axis is beyond any city tile.
+    ijk &= (1 << 21) - 1
+    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+
+
+def overlap_mask(sat_xyz: np.ndarray, ground_xyz: np.ndarray, cell_m: float) -> np.ndarray:
+    """True for the satellite points whose voxel also holds a ground point."""
+    if len(sat_xyz) == 0 or len(ground_xyz) == 0:
+        return np.zeros(len(sat_xyz), bool)
+    origin = np.minimum(sat_xyz.min(axis=0), ground_xyz.min(axis=0))
+    return np.isin(_voxel_keys(sat_xyz, origin, cell_m), np.unique(_voxel_keys(ground_xyz, origin, cell_m)))
+
+
+def dsm_normals(xyz: np.ndarray, dsm: np.ndarray, transform) -> np.ndarray:
+    """Unit normals of the DSM surface at the points' cells (central differences)."""
+    z = np.asarray(dsm, np.float64)
+    filled = np.where(np.isfinite(z), z, np.nanmedian(z) if np.isfinite(z).any() else 0.0)
+    gy_rows, gx = np.gradient(filled)
+    gx = gx / transform.a
+    gy = gy_rows / transform.e
+    inv = ~transform
+    col = np.floor(inv.a * xyz[:, 0] + inv.b * xyz[:, 1] + inv.c).astype(np.int64)
+    row = np.floor(inv.d * xyz[:, 0] + inv.e * xyz[:, 1] + inv.f).astype(np.int64)
+    col = np.clip(col, 0, z.shape[1] - 1)
+    row = np.clip(row, 0, z.shape[0] - 1)
+    n = np.stack([-gx[row, col], -gy[row, col], np.ones(len(xyz))], axis=1)
+    return (n / np.linalg.norm(n, axis=1, keepdims=True)).astype(np.float32)
+
+
+def fuse(satellite: PointCloud, ground: PointCloud, cell_m: float) -> tuple[PointCloud, int]:
+    """Satellite points outside the ground's voxels, then every ground point; sources
+    labelled, satellite points with no cameras. Returns the cloud and how many
+    satellite points were replaced."""
+    drop = overlap_mask(satellite.xyz, ground.xyz, cell_m)
+    sat = satellite.subset(~drop)
+    n = len(sat)
+    rgb = sat.rgb if sat.rgb is not None else np.full((n, 3), 128, np.uint8)
+    g_rgb = ground.rgb if ground.rgb is not None else np.full((len(ground), 3), 128, np.uint8)
+    sat_n = sat.normals if sat.normals is not None else np.tile(np.float32([0, 0, 1]), (n, 1))
+    g_n = ground.normals if ground.normals is not None else np.zeros((len(ground), 3), np.float32)
+    g_vis = ground.visibility or Visibility.from_lists([[]] * len(ground))
+    sat_vis = Visibility(np.zeros(n + 1, np.int64), np.zeros(0, np.int32))
+    fused = PointCloud(np.vstack([sat.xyz, ground.xyz]), np.vstack([rgb, g_rgb]), np.vstack([sat_n, g_n]),
+                       np.r_[np.full(n, SOURCE_SATELLITE, np.uint8), np.full(len(ground), SOURCE_GROUND, np.uint8)],
+                       Visibility.concat([sat_vis, g_vis]))
+    return fused, int(drop.sum())

@@ -1,0 +1,388 @@
+"""`crossview register WS` (seed 3.3): the ground cloud onto the satellite DSM.
+
+over-view buildings (DSM top-hat, NDVI) ─┐
+ground façade segments (levelled, metric) ┴─► local exhaustive search ─► global MRF ─►
+per-segment Sim2 ─► blended along the trajectory per camera ─► vertical offset on terrain ─►
+cameras, dense points (via the camera that saw each first) ─► pose-prior BA ─► fusion;
+ICP from the same coarse start beside it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from crossview.errors import InputError
+from crossview.geometry.transforms import SE3, Sim2, Sim3, umeyama
+from crossview.io.atomic import atomic_path, write_json
+from crossview.io.pointcloud import SOURCE_GROUND, PointCloud, read_las, write_las
+from crossview.registration import export, fusion, global_mrf, icp, pose_refine
+from crossview.registration import ground_buildings as gb
+from crossview.registration import local_search as ls
+from crossview.registration import overview_buildings as ob
+from crossview.registration.trajectory_warp import PathWarp, arc_length, consistent_anchors, nearest_arc
+from crossview.registration.vertical import terrain_sampler, vertical_offsets
+
+MIN_GROUND_POINTS = 1000
+
+
+@dataclass
+class Inputs:
+    dsm: np.ndarray
+    transform: object
+    crs_wkt: str
+    epsg: int
+    ndvi: np.ndarray | None
+    satellite: PointCloud
+    ground: PointCloud
+    stamps: np.ndarray
+    poses_wc: list[SE3]            # world_from_cam, ground frame
+    model: object                  # ColmapModel of ground/sparse
+    gps_utm: tuple[np.ndarray, np.ndarray] | None   # (times, (n, 3) UTM)
+
+
+def _read(ws, log) -> Inputs:
+    import pyproj
+
+    from crossview.io.colmap import read_colmap_model
+    from crossview.io.raster import read_raster
+    from crossview.io.trajectory import read_tum
+
+    dsm_path = ws.satellite("dsm.tif")
+    r = read_raster(dsm_path, bands=1)
+    z = np.asarray(r.data, np.float64).squeeze()
+    if r.nodata is not None and np.isfinite(r.nodata):
+        z[z == r.nodata] = np.nan
+    if not np.isfinite(z).any():
+        raise InputError("the DSM has no valid cell", dsm_path)
+    if r.crs is None:
+        raise InputError("the DSM has no CRS: cannot place the registration in UTM", dsm_path)
+    crs = pyproj.CRS.from_user_input(r.crs)
+    epsg = crs.to_epsg()
+    if epsg is None:
+        raise InputError("the DSM's CRS has no EPSG code", dsm_path)
+    ndvi = None
+    ndvi_path = ws.satellite("ndvi.tif")
+    if ndvi_path.exists():
+        n = read_raster(ndvi_path, bands=1)
+        ndvi = np.asarray(n.data, np.float32).squeeze()
+    elif ws.satellite("ortho.tif").exists():
+        ndvi = ob.ndvi_from_ortho(np.asarray(read_raster(ws.satellite("ortho.tif")).data))
+    if ndvi is not None and ndvi.shape != z.shape:
+        log.warning("NDVI grid %s differs from the DSM's %s: trees are not removed", ndvi.shape, z.shape)
+        ndvi = None
+    ground = read_las(ws.ground("dense.las"))
+    _check_ground(ground, ws.ground("dense.las"))
+    stamps, poses = read_tum(ws.ground("trajectory.tum"))
+    if len(poses) < 2:
+        raise InputError("the trajectory needs at least two poses", ws.ground("trajectory.tum"))
+    model = read_colmap_model(ws.ground("sparse"))
+    gps = None
+    if ws.gps_path.exists():
+        from crossview.geometry.geodesy import lonlat_to_utm
+        from crossview.io.gps import read_gps_csv
+
+        track = read_gps_csv(ws.gps_path)
+        e, nn = lonlat_to_utm(track.lon, track.lat, epsg)
+        alt = track.alt if track.alt is not None else np.zeros(len(track))
+        gps = (np.asarray(track.time_s, np.float64), np.stack([e, nn, alt], axis=1))
+    return Inputs(z, r.transform, crs.to_wkt(), int(epsg), ndvi, read_las(ws.satellite("cloud.las")), ground,
+                  stamps, poses, model, gps)
+
+
+def _check_ground(cloud: PointCloud, path) -> None:
+    if len(cloud) < MIN_GROUND_POINTS:
+        raise InputError(f"degenerate ground cloud: {len(cloud)} points (need {MIN_GROUND_POINTS})", path)
+    xyz = cloud.xyz[np.isfinite(cloud.xyz).all(axis=1)]
+    sv = np.linalg.svd(xyz[:: max(1, len(xyz) // 20000)] - xyz.mean(axis=0), compute_uv=False)
+    if len(xyz) < MIN_GROUND_POINTS or sv[0] <= 0 or sv[1] / sv[0] < 1e-3 or sv[2] / sv[0] < 1e-4:
+        raise InputError("degenerate ground cloud: its points lie on a line or a plane", path)
+
+
+def _gps_similarity(inp: Inputs) -> Sim3 | None:
+    """Trajectory (ground frame) -> GPS (UTM) similarity from time-matched fixes."""
+    if inp.gps_utm is None:
+        return None
+    t, utm = inp.gps_utm
+    c = np.array([p.t for p in inp.poses_wc])
+    ok = (t >= inp.stamps[0]) & (t <= inp.stamps[-1])
+    if ok.sum() < 3:
+        return None
+    src = np.stack([np.interp(t[ok], inp.stamps, c[:, k]) for k in range(3)], axis=1)
+    if np.linalg.norm(src - src.mean(0), axis=1).max() < 1e-9:
+        return None
+    return umeyama(src, utm[ok], with_scale=True)
+
+
+def _first_views(cloud: PointCloud) -> np.ndarray:
+    """Smallest camera id per point (the first camera that saw it), -1 when none."""
+    vis = cloud.visibility
+    out = np.full(len(cloud), -1, np.int64)
+    if vis is None or vis.ids.size == 0:
+        return out
+    has = vis.counts > 0
+    out[has] = np.minimum.reduceat(vis.ids.astype(np.int64), vis.offsets[:-1][has])
+    return out
+
+
+def _id_to_frame(ids: np.ndarray, model, centres: np.ndarray, log, report) -> np.ndarray:
+    """Trajectory rows of visibility camera ids. The contract is COLMAP image ids of
+    ground/sparse; a producer numbering by frame index (image id - 1) is recognised and
+    reported rather than silently mismatched."""
+    from scipy.spatial import cKDTree
+
+    image_ids = np.array([im.image_id for im in model.images], np.int64)
+    img_centres = np.array([im.pose.center for im in model.images]).reshape(-1, 3)
+    _, img_frame = cKDTree(centres).query(img_centres)
+    lut = {int(i): int(f) for i, f in zip(image_ids, np.atleast_1d(img_frame))}
+    uniq = np.unique(ids[ids >= 0])
+    offset = 0
+    if len(uniq) and not np.isin(uniq, image_ids).all():
+        if np.isin(uniq + 1, image_ids).all():
+            offset = 1
+            log.warning("visibility ids are frame indices (COLMAP image id - 1), not image ids: mapped with +1")
+            report.counts["visibility_ids_shifted"] = 1
+        else:
+            log.warning("%d visibility ids name no sparse image: those points go with the nearest camera",
+                        int((~np.isin(uniq, image_ids)).sum()))
+    out = np.full(len(ids), -1, np.int64)
+    for i in uniq:
+        f = lut.get(int(i) + offset)
+        if f is not None:
+            out[ids == i] = f
+    return out
+
+
+def _apply_per_frame(xyz: np.ndarray, normals: np.ndarray | None, frame: np.ndarray, sims: list[Sim3]):
+    out = np.empty_like(xyz)
+    nout = None if normals is None else np.empty_like(normals)
+    order = np.argsort(frame, kind="stable")
+    f_sorted = frame[order]
+    uniq, start, count = np.unique(f_sorted, return_index=True, return_counts=True)
+    for f, a, n in zip(uniq, start, count):
+        idx = order[a:a + n]
+        out[idx] = sims[f].apply(xyz[idx])
+        if normals is not None:
+            nout[idx] = sims[f].rotate(normals[idx])
+    return out, nout
+
+
+def _wc_under(p: SE3, S: Sim3) -> SE3:
+    """world_from_cam after the world is mapped by S."""
+    return SE3(S.R @ p.R, S.apply(p.t[None])[0])
+
+
+def _cw_under(p: SE3, S: Sim3) -> SE3:
+    C = S.apply(p.center[None])[0]
+    R = p.R @ S.R.T
+    return SE3(R, -R @ C)
+
+
+def _refit(warp: PathWarp, searched, boundaries, centroids, cq, path_s, dm, cfg):
+    """Each searched segment restarted from the blended transform at its centroid and
+    polished on its own boundary together with its neighbours' (within the blend
+    scale, where the drift is negligible): one wall alone leaves the slide along
+    itself and the rotation weakly fixed. The outliers of the MRF step thus come
+    back consistent with their neighbours, and the warp is rebuilt from all of them."""
+    chosen, errors = {}, {}
+    cen = centroids[searched]
+    s_of = nearest_arc(cen, cq[:, :2], path_s)
+    for node, i in enumerate(searched):
+        pred = warp.at(s_of[node:node + 1], cen[node:node + 1])[0]
+        near = searched[np.linalg.norm(cen - cen[node], axis=1) <= cfg.blend_sigma_m]
+        pts = np.concatenate([boundaries[j] for j in near])
+        T = ls.refine_sim2(pts, pred, dm, with_scale=True, scale_tolerance=cfg.scale_tolerance)
+        chosen[int(i)] = T
+        errors[int(i)] = float(np.mean(np.minimum(dm.lookup(T(boundaries[i])), 5.0)))
+    matched = [int(i) for i in searched if errors[int(i)] <= cfg.max_mean_error_m]
+    if not matched:
+        return chosen, errors, matched, warp
+    mass = np.array([len(boundaries[i]) for i in matched], np.float64)
+    new = PathWarp(nearest_arc(centroids[matched], cq[:, :2], path_s), [chosen[i] for i in matched], mass,
+                   cfg.blend_sigma_m)
+    return chosen, errors, matched, new
+
+
+def run(ctx) -> None:
+    ws, cfg, rep, log = ctx.ws, ctx.cfg.registration, ctx.report, ctx.log
+    with rep.phase("read"):
+        inp = _read(ws, log)
+
+    with rep.phase("overview_buildings"):
+        over = ob.extract_overview_buildings(inp.dsm, inp.transform, tophat_size_m=cfg.tophat_size_m,
+                                             min_height_m=cfg.min_building_height_m,
+                                             min_area_m2=cfg.min_building_area_m2, ndvi=inp.ndvi,
+                                             ndvi_threshold=cfg.ndvi_tree_threshold)
+        if over.count == 0:
+            raise InputError("no buildings found in the DSM (top-hat, height and area thresholds)",
+                             ws.satellite("dsm.tif"))
+        dm = ls.distance_map(over.boundary, inp.transform)
+    rep.counts["overview_segments"] = int(over.count)
+
+    with rep.phase("ground_buildings"):
+        xyz = inp.ground.xyz
+        centres = np.array([p.t for p in inp.poses_wc])
+        cam_up = -np.mean([p.R[:, 1] for p in inp.poses_wc], axis=0)
+        normals, variation = gb.pca_normals(xyz, cfg.normal_k)
+        gps_sim = _gps_similarity(inp)
+        try:
+            lf = gb.level_frame(xyz, normals, centres, tolerance_deg=cfg.vertical_tolerance_deg,
+                                camera_height_m=cfg.camera_height_m, scale=None if gps_sim is None else gps_sim.s,
+                                camera_up=cam_up, planar=variation < 0.02)
+        except ValueError as e:
+            raise InputError(f"degenerate ground cloud: {e}", ws.ground("dense.las")) from None
+        log.info("level frame: scale %.4f from %s (camera height %.3f units)", lf.scale,
+                 "GPS" if gps_sim is not None else "the camera height", lf.camera_height_units)
+        q = lf.apply(xyz)
+        nq = normals @ lf.B.T
+        is_ground = np.abs(nq[:, 2]) > np.cos(np.radians(cfg.vertical_tolerance_deg))
+        hag = gb.height_above_ground(q, is_ground)
+        seg = gb.facade_segments(q, nq, tolerance_deg=cfg.vertical_tolerance_deg, grid_m=cfg.grid_m,
+                                 min_points=cfg.min_segment_points, height_above_ground=hag)
+        if seg.count == 0:
+            raise InputError("no building façades found in the ground cloud", ws.ground("dense.las"))
+        cq = lf.apply(centres)
+        path_s = arc_length(cq[:, :2])
+    rep.counts["segments_total"] = int(seg.count)
+    boundaries = [seg.boundary(k) for k in range(seg.count)]
+
+    with rep.phase("local_search"):
+        hyp, stats = ls.search(boundaries, seg.centroids, dm, over.bboxes, rotation_step_deg=cfg.rotation_step_deg,
+                               group_size=cfg.group_size, radius_m=cfg.radius_fraction * path_s[-1],
+                               max_mean_error_m=cfg.max_mean_error_m)
+    rep.counts.update(hypotheses_evaluated=int(stats.evaluated), hypotheses_kept=int(len(hyp)),
+                      hypotheses_per_second=round(stats.per_second, 1))
+    searched = np.unique(hyp.segment)
+    if len(searched) == 0:
+        raise InputError("no ground building segment matches an over-view building: the clouds do not overlap",
+                         ws.ground("dense.las"))
+
+    with rep.phase("global_mrf"):
+        R = np.stack([np.stack([np.cos(hyp.theta), -np.sin(hyp.theta)], 1),
+                      np.stack([np.sin(hyp.theta), np.cos(hyp.theta)], 1)], 1)
+        labels = global_mrf.Labels(hyp.theta.copy(), hyp.t - np.einsum("kij,kj->ki", R, hyp.centroid))
+        params = global_mrf.MrfParams(cfg.k_adjacent, cfg.d_th_m, np.radians(cfg.theta_th_deg), cfg.t_th_m,
+                                      cfg.p1_factor, cfg.h_fraction)
+        res = global_mrf.solve([boundaries[i] for i in searched], seg.centroids[searched], labels, dm, params,
+                               total_boundary_points=int(sum(len(b) for b in boundaries)))
+        chosen: dict[int, Sim2] = {}
+        errors: dict[int, float] = {}
+        for node, i in enumerate(searched):
+            T = Sim2(1.0, float(labels.theta[res.assign[node]]), labels.b[res.assign[node]])
+            T = ls.refine_sim2(boundaries[i], T, dm, with_scale=True, scale_tolerance=cfg.scale_tolerance)
+            chosen[int(i)] = T
+            errors[int(i)] = float(np.mean(np.minimum(dm.lookup(T(boundaries[i])), 5.0)))
+        matched = [i for i in chosen if errors[i] <= cfg.max_mean_error_m]
+    rep.counts["segments_matched"] = len(matched)
+    if not matched:
+        raise InputError("no ground building segment registers within the error limit: no overlap",
+                         ws.ground("dense.las"))
+
+    with rep.phase("trajectory_warp"):
+        m = np.array(matched)
+        anchor_s = nearest_arc(seg.centroids[m], cq[:, :2], path_s)
+        mass = np.array([len(boundaries[i]) for i in m], np.float64)
+        keep = consistent_anchors(anchor_s, [chosen[i] for i in m], seg.centroids[m], mass, cfg.blend_sigma_m,
+                                  cfg.anchor_max_shift_m, np.radians(cfg.theta_th_deg) / 2)
+        warp = PathWarp(anchor_s[keep], [chosen[i] for i in m[keep]], mass[keep], cfg.blend_sigma_m)
+        chosen, errors, matched, warp = _refit(warp, searched, boundaries, seg.centroids, cq, path_s, dm, cfg)
+        m = np.array(matched)
+        anchor_s = nearest_arc(seg.centroids[m], cq[:, :2], path_s)
+        keep = np.ones(len(m), bool)
+        frame_sim2 = warp.at(path_s, cq[:, :2])
+    rep.counts["anchors"] = int(keep.sum())
+    rep.counts["segments_matched"] = len(matched)
+
+    with rep.phase("vertical"):
+        first = _first_views(inp.ground)
+        point_frame = _id_to_frame(first, inp.model, centres, log, rep)
+        lost = point_frame < 0
+        if lost.any():
+            from scipy.spatial import cKDTree
+
+            point_frame[lost] = cKDTree(cq[:, :2]).query(q[lost, :2])[1]
+        flat = [T.to_sim3(0.0) for T in frame_sim2]
+        g_idx = np.flatnonzero(is_ground & (np.abs(hag) < 0.3))
+        g_map, _ = _apply_per_frame(q[g_idx], None, point_frame[g_idx], flat)
+        sampler = terrain_sampler(inp.dsm, inp.transform, over.tophat, cfg.terrain_max_tophat_m, over.labels)
+        try:
+            vfit = vertical_offsets(g_map, point_frame[g_idx], path_s, sampler, path_s, cfg.blend_sigma_m)
+        except ValueError as e:
+            raise InputError(f"{e}", ws.satellite("dsm.tif")) from None
+        frame_sim3 = [T.to_sim3(float(dz)).compose(lf.sim3()) for T, dz in zip(frame_sim2, vfit.offset)]
+    rep.counts["terrain_points"] = vfit.points_used
+
+    with rep.phase("apply"):
+        reg_xyz, reg_n = _apply_per_frame(xyz, inp.ground.normals, point_frame, frame_sim3)
+        poses_utm = [_wc_under(p, S) for p, S in zip(inp.poses_wc, frame_sim3)]
+        image_frame = _id_to_frame(np.array([im.image_id for im in inp.model.images], np.int64), inp.model,
+                                   centres, log, rep) if inp.model.images else np.zeros(0, np.int64)
+        image_sims = {im.image_id: frame_sim3[f] for im, f in zip(inp.model.images, image_frame)}
+
+    with rep.phase("pose_refinement"):
+        refined = pose_refine.refine(ws.ground("sparse"), image_sims, cfg.pose_prior_sigma_m)
+        if refined.poses is None:
+            log.info("pose refinement skipped: %s", refined.reason)
+            rep.counts["pose_refinement_skipped"] = 1
+        else:
+            corrections = {}
+            for im, f in zip(inp.model.images, image_frame):
+                if im.image_id in refined.poses:
+                    target = _cw_under(im.pose, image_sims[im.image_id])
+                    corrections[int(f)] = refined.poses[im.image_id].inverse().compose(target)
+            for f, C in corrections.items():
+                sel = point_frame == f
+                reg_xyz[sel] = C.apply(reg_xyz[sel])
+                if reg_n is not None:
+                    reg_n[sel] = C.rotate(reg_n[sel])
+                poses_utm[f] = _wc_under(poses_utm[f], C)
+            rep.counts["pose_refinement_observations"] = refined.observations
+        rep.extra["pose_refinement"] = refined.reason
+
+    registered = PointCloud(reg_xyz, inp.ground.rgb, None if reg_n is None else reg_n.astype(np.float32),
+                            np.full(len(reg_xyz), SOURCE_GROUND, np.uint8), inp.ground.visibility)
+
+    icp_poses = None
+    if cfg.icp_baseline:
+        with rep.phase("icp_baseline"):
+            coarse = gps_sim
+            if coarse is None:
+                # Without GPS the coarse start is the registration's best-supported single transform.
+                k = int(np.argmax(mass))
+                coarse = chosen[int(m[k])].to_sim3(float(np.median(vfit.offset))).compose(lf.sim3())
+            rng = np.random.default_rng(0)
+            sub = rng.choice(len(xyz), min(len(xyz), 30000), replace=False)
+            sat_n = fusion.dsm_normals(inp.satellite.xyz, inp.dsm, inp.transform)
+            r_icp = icp.point_to_plane(coarse.apply(xyz[sub]), inp.satellite.xyz, sat_n,
+                                       max_distance_m=cfg.icp_max_distance_m, iterations=cfg.icp_iterations)
+            S_icp = r_icp.transform.compose(coarse)
+            icp_poses = [_wc_under(p, S_icp) for p in inp.poses_wc]
+            rep.counts["icp_inliers"] = r_icp.inliers
+            rep.extra["icp"] = {"rmse_m": r_icp.rmse_m, "iterations": r_icp.iterations,
+                                "coarse_start": "gps" if gps_sim is not None else "best segment"}
+
+    with rep.phase("fusion"):
+        sat = inp.satellite
+        sat = PointCloud(sat.xyz, sat.rgb, fusion.dsm_normals(sat.xyz, inp.dsm, inp.transform), sat.source)
+        fused, replaced = fusion.fuse(sat, registered, cfg.fusion_cell_m)
+    rep.counts.update(satellite_points_replaced=replaced, fused_points=len(fused), ground_points=len(registered))
+
+    with rep.phase("write"):
+        from crossview.io.trajectory import write_tum
+
+        export.write_cameras(ws.registration("cameras"), inp.model, image_sims,
+                             refined.poses if refined.poses is not None else None)
+        write_las(ws.registration("ground_registered.las"), registered, crs_wkt=inp.crs_wkt)
+        write_las(ws.registration("fused.las"), fused, crs_wkt=inp.crs_wkt)
+        write_tum(ws.registration("trajectory_utm.tum"), inp.stamps, poses_utm)
+        if icp_poses is not None:
+            write_tum(ws.registration("trajectory_utm_icp.tum"), inp.stamps, icp_poses)
+        export.write_overview_geojson(ws.registration("buildings_over.geojson"), over, inp.transform, inp.epsg)
+        export.write_ground_geojson(ws.registration("buildings_ground.geojson"), boundaries, chosen, matched,
+                                    inp.epsg)
+        with atomic_path(ws.registration("segments.npz")) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, point_segment=seg.point_segment.astype(np.int32))
+        write_json(ws.registration("transforms.json"), export.transforms_document(
+            lf, seg, boundaries, hyp, searched, res, chosen, errors, matched, anchor_s, m, keep, vfit,
+            "gps" if gps_sim is not None else "camera_height", stats, cfg.blend_sigma_m))

@@ -1,0 +1,98 @@
+"""Vertical alignment (seed 3.3.4): the ground-view ground points against the DSM's terrain.
+
+The horizontal registration leaves heights in the levelled frame's arbitrary datum.
+Road points seen from the car lie on the terrain, which the DSM samples wherever
+no building or tree stands (a low white top-hat), so the height offset is the
+median of DSM minus point height over those points. It is taken per camera (the
+points each camera saw first) and smoothed in arc length, so slow vertical drift
+is followed while a few bad cells (a parked car, a blurred wall foot) are not.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from crossview.registration.trajectory_warp import smooth_along
+
+
+@dataclass(frozen=True)
+class TerrainSampler:
+    """Bilinear DSM heights where the top-hat says terrain, NaN elsewhere."""
+
+    dsm: np.ndarray           # (rows, cols)
+    terrain: np.ndarray       # (rows, cols) bool: cells usable as terrain
+    transform: object         # GDAL affine of the north-up grid
+
+    def __call__(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        inv = ~self.transform
+        col = inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c - 0.5
+        row = inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f - 0.5
+        h, w = self.dsm.shape
+        c0, r0 = np.floor(col).astype(np.int64), np.floor(row).astype(np.int64)
+        ok = (c0 >= 0) & (r0 >= 0) & (c0 < w - 1) & (r0 < h - 1)
+        out = np.full(len(xy), np.nan)
+        c0, r0, fc, fr = c0[ok], r0[ok], col[ok] - c0[ok], row[ok] - r0[ok]
+        z = self.dsm
+        t = self.terrain
+        val = ((1 - fc) * (1 - fr) * z[r0, c0] + fc * (1 - fr) * z[r0, c0 + 1]
+               + (1 - fc) * fr * z[r0 + 1, c0] + fc * fr * z[r0 + 1, c0 + 1])
+        usable = t[r0, c0] & t[r0, c0 + 1] & t[r0 + 1, c0] & t[r0 + 1, c0 + 1]
+        out[np.flatnonzero(ok)] = np.where(usable, val, np.nan)
+        return out
+
+
+def terrain_sampler(dsm: np.ndarray, transform, tophat: np.ndarray, max_tophat_m: float = 1.5,
+                    buildings: np.ndarray | None = None, margin_m: float = 2.0) -> TerrainSampler:
+    """Terrain cells: low top-hat (the opening's disk spans the DSM noise, so the
+    threshold sits above the noise floor, below a building) and away from the
+    building segments, whose blurred wall feet would read as raised ground."""
+    import cv2
+
+    z = np.asarray(dsm, np.float64)
+    ok = np.isfinite(z) & (np.asarray(tophat) < max_tophat_m)
+    if buildings is not None:
+        r = max(1, int(round(margin_m / abs(float(transform.a)))))
+        grown = cv2.dilate((np.asarray(buildings) > 0).astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+        ok &= grown == 0
+    return TerrainSampler(z, ok, transform)
+
+
+@dataclass(frozen=True)
+class VerticalFit:
+    offset: np.ndarray        # (q,) metres to add to the heights at each query arc length
+    samples_s: np.ndarray     # arc lengths of the per-camera medians used
+    samples_dz: np.ndarray
+    points_used: int
+
+
+def vertical_offsets(ground_xyz: np.ndarray, point_camera: np.ndarray, camera_s: np.ndarray,
+                     sampler: TerrainSampler, query_s: np.ndarray, sigma_m: float,
+                     min_points: int = 20) -> VerticalFit:
+    """ground_xyz: ground-plane points already placed in map xy (heights in any datum);
+    point_camera: the camera row (index into camera_s) of each point. Raises ValueError
+    when no camera has enough points on terrain (no overlap with the DSM)."""
+    dz = sampler(ground_xyz[:, :2]) - ground_xyz[:, 2]
+    ok = np.isfinite(dz)
+    cam = np.asarray(point_camera, np.int64)[ok]
+    dz = dz[ok]
+    order = np.argsort(cam, kind="stable")
+    cam, dz = cam[order], dz[order]
+    uniq, start, count = np.unique(cam, return_index=True, return_counts=True)
+    med, s, mass = [], [], []
+    for c, a, n in zip(uniq, start, count):
+        if n >= min_points:
+            med.append(float(np.median(dz[a:a + n])))
+            s.append(float(camera_s[c]))
+            mass.append(float(n))
+    if not med:
+        raise ValueError("no ground points over the DSM terrain: no vertical overlap")
+    med, s, mass = np.array(med), np.array(s), np.array(mass)
+    # Whole-camera outliers (a camera seeing mostly a car park's roof) go before the
+    # final smoothing: residuals against a first smooth pass, robust scale.
+    resid = med - smooth_along(s, s, med, mass, sigma_m)
+    mad = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
+    keep = np.abs(resid) <= max(4.0 * mad, 0.5)
+    return VerticalFit(smooth_along(query_s, s[keep], med[keep], mass[keep], sigma_m), s[keep], med[keep],
+                       int(mass[keep].sum()))

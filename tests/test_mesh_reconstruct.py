@@ -1,0 +1,133 @@
+"""Known-answer tests of the visibility meshing (crossview.mesh)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from crossview.errors import InputError
+from crossview.mesh.delaunay import tetrahedralize
+from crossview.mesh.prepare import RayPoints, highest_per_cell, merge_close_points, prepare_points
+from crossview.mesh.raywalk import _bary, walk_cells
+from crossview.mesh.reconstruct import MeshParams, mesh_points
+
+
+def _box(n, size, rng):
+    """Points on the surface of [0, size]^3 and their outward normals."""
+    face = rng.integers(0, 6, n)
+    axis, side = face // 2, (face % 2) * size
+    p = rng.uniform(0, size, (n, 3))
+    nrm = np.zeros((n, 3))
+    p[np.arange(n), axis] = side
+    nrm[np.arange(n), axis] = np.where(side > 0, 1.0, -1.0)
+    return p, nrm
+
+
+def _seen_by(p, nrm, cams, rng, k=5):
+    lists = []
+    for i in range(len(p)):
+        d = cams - p[i]
+        vis = np.flatnonzero(d @ nrm[i] > 0.3 * np.linalg.norm(d, axis=1))
+        lists.append(rng.permutation(vis)[:k])
+    off = np.concatenate([[0], np.cumsum([len(v) for v in lists])]).astype(np.int64)
+    return off, np.concatenate(lists).astype(np.int32)
+
+
+def test_box_seen_from_around_is_recovered_closed():
+    import trimesh
+
+    rng = np.random.default_rng(1)
+    size = 4.0
+    p, nrm = _box(4000, size, rng)
+    p += rng.normal(0, 0.005, p.shape)
+    d = rng.normal(size=(40, 3))
+    cams = size / 2 + 10 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    off, ids = _seen_by(p, nrm, cams, rng)
+    pts = RayPoints(p, np.ones(len(p), np.uint8), off, ids, np.zeros(len(p), bool))
+    tm = mesh_points(pts, cams, MeshParams(sigma=0.05, min_component_faces=10, max_edge_factor=100), 0.06)
+    m = trimesh.Trimesh(tm.vertices, tm.faces, process=False)
+    # Within a few cm of the true box: every vertex, and the enclosed volume.
+    dist = np.min(np.abs(np.concatenate([tm.vertices, size - tm.vertices], axis=1)), axis=1)
+    assert dist.max() < 0.03
+    assert abs(m.volume - size ** 3) / size ** 3 < 0.02
+    # Closed up to a few edges, and oriented outwards (positive volume).
+    edges = np.sort(m.edges, axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert (counts == 1).mean() < 0.005 and counts.max() == 2
+    assert m.volume > 0
+
+
+def test_vertical_rays_reproduce_a_height_field():
+    rng = np.random.default_rng(2)
+    x, y = np.meshgrid(np.arange(0, 20, 0.5), np.arange(0, 20, 0.5))
+    f = lambda x, y: 2 + 0.5 * np.sin(x / 3) + 0.3 * np.cos(y / 4)  # noqa: E731
+    xyz = np.column_stack([x.ravel(), y.ravel(), f(x, y).ravel()])
+    xyz[:, 2] += rng.normal(0, 0.01, len(xyz))
+    n = len(xyz)
+    pts, _ = prepare_points(xyz, np.zeros(n, np.uint8), np.zeros(n + 1, np.int64), np.zeros(0, np.int32),
+                            0.05, 0.5)
+    assert pts.vertical.all()
+    tm = mesh_points(pts, np.zeros((0, 3)), MeshParams(sigma=0.1), 0.5)
+    c = tm.vertices[tm.faces].mean(axis=1)
+    assert np.abs(c[:, 2] - f(c[:, 0], c[:, 1])).max() < 0.1
+    # One sheet over the whole grid: about two triangles per grid cell, normals up.
+    assert len(tm.faces) > 0.9 * 2 * 39 * 39
+    v = tm.vertices[tm.faces]
+    nz = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])[:, 2]
+    assert (nz > 0).all()
+
+
+def test_ray_walk_visits_the_tetrahedra_the_segment_crosses():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, 1, (60, 3))
+    tri = tetrahedralize(pts)
+    a = np.array([-0.3, 0.5, 0.5])
+    end = int(np.argmax(pts[:, 0]))
+    b = tri.points[end]
+    start = int(tri.locate(a[None])[0])
+    cells, ts = walk_cells(tri.points, tri.tets, tri.neighbors, start, a, b, end, 1000)
+    assert cells[0] == start and end in tri.tets[cells[-1]]
+    for c0, c1 in zip(cells[:-1], cells[1:]):
+        assert c1 in tri.neighbors[c0]
+    # The middle of each visited stretch of the segment is inside the visited cell.
+    lam = np.empty(4)
+    t_prev = 0.0
+    for c, t in zip(cells, ts):
+        _bary(tri.points, tri.tets[c], a + 0.5 * (t_prev + t) * (b - a), lam)
+        assert (lam >= -1e-9).all()
+        t_prev = t
+    # And the walk agrees with brute force: every cell the segment crosses, no more.
+    samples = a + np.linspace(0, 1, 4001)[:-1, None] * (b - a)
+    crossed = set(tri.locate(samples).tolist())
+    assert crossed <= set(cells.tolist()) | {-1}
+
+
+def test_merge_keeps_union_of_cameras_and_never_mixes_sources():
+    xyz = np.array([[0, 0, 0], [0.01, 0, 0], [0.02, 0.01, 0], [5, 5, 5.0]])
+    src = np.array([1, 1, 0, 1], np.uint8)
+    off = np.array([0, 1, 3, 3, 4])
+    ids = np.array([0, 1, 2, 0], np.int32)
+    pts, stats = prepare_points(xyz, src, off, ids, 0.05, 1.0)
+    assert stats["merged"] == 3
+    g = np.flatnonzero((pts.source == 1) & (pts.xyz[:, 0] < 1))[0]
+    assert sorted(pts.vis_ids[pts.vis_offsets[g]:pts.vis_offsets[g + 1]].tolist()) == [0, 1, 2]
+    _, cluster = merge_close_points(xyz, src, 0.05)
+    assert cluster[2] != cluster[0]
+    top = highest_per_cell(np.array([[0.1, 0.1], [0.2, 0.2], [1.5, 0.1]]), np.array([1.0, 3.0, 0.0]), 1.0)
+    assert top.tolist() == [1, 2]
+
+
+def test_bad_inputs_give_input_errors():
+    empty = RayPoints(np.zeros((0, 3)), np.zeros(0, np.uint8), np.zeros(1, np.int64), np.zeros(0, np.int32),
+                      np.zeros(0, bool))
+    with pytest.raises(InputError, match="no point"):
+        mesh_points(empty, np.zeros((0, 3)), MeshParams(), 1.0)
+    flat = np.column_stack([np.random.default_rng(0).uniform(0, 10, (50, 2)), np.zeros(50)])
+    with pytest.raises(InputError, match="coplanar"):
+        tetrahedralize(flat)
+    # Ground points no camera saw, and no satellite points: nothing casts a ray.
+    n = 20
+    pts, stats = prepare_points(np.random.default_rng(1).uniform(0, 1, (n, 3)), np.ones(n, np.uint8),
+                                np.zeros(n + 1, np.int64), np.zeros(0, np.int32), 0.0, 1.0)
+    assert stats["dropped_ground_without_views"] == n
+    with pytest.raises(InputError):
+        mesh_points(pts, np.zeros((0, 3)), MeshParams(), 1.0)

@@ -1,0 +1,62 @@
+"""Fusion keeps ground points where both sources exist; point-to-plane ICP recovers a known motion."""
+import numpy as np
+from affine import Affine
+
+from crossview.geometry.transforms import SE3, rotation_from_axis_angle
+from crossview.io.pointcloud import SOURCE_GROUND, SOURCE_SATELLITE, PointCloud, Visibility
+from crossview.registration import fusion, icp
+
+
+def test_fusion_replaces_satellite_points_in_shared_voxels_only():
+    g = np.mgrid[0:20, 0:20].reshape(2, -1).T * 1.0 + 0.5
+    sat = PointCloud(np.c_[g, np.zeros(len(g))], np.full((len(g), 3), 90, np.uint8), None,
+                     np.full(len(g), SOURCE_SATELLITE, np.uint8))
+    # ground points cover x < 5 on the road, plus a façade at x = 10 from 2 m up (the roof cell stays)
+    road = np.c_[np.random.default_rng(0).uniform(0, 5, (500, 2)), np.zeros(500) + 0.1]
+    wall = np.c_[np.full(50, 10.2), np.linspace(0, 20, 50), np.full(50, 3.0)]
+    gp = np.vstack([road, wall])
+    ground = PointCloud(gp, np.full((len(gp), 3), 200, np.uint8), np.tile(np.float32([0, 0, 1]), (len(gp), 1)),
+                        np.full(len(gp), SOURCE_GROUND, np.uint8), Visibility.from_lists([[7]] * len(gp)))
+    fused, replaced = fusion.fuse(sat, ground, 1.0)
+    assert replaced == 25                       # the 5 x 5 road cells
+    assert len(fused) == 400 - 25 + len(gp)
+    assert (fused.source == SOURCE_GROUND).sum() == len(gp)
+    s = fused.xyz[fused.source == SOURCE_SATELLITE]
+    assert not ((s[:, 0] < 5) & (s[:, 1] < 5)).any() and ((s[:, 0] > 10) & (s[:, 0] < 11)).sum() == 20
+    assert fused.visibility.counts[fused.source == SOURCE_SATELLITE].max() == 0
+    assert (fused.visibility.counts[fused.source == SOURCE_GROUND] == 1).all()
+
+
+def test_dsm_normals_of_a_slope():
+    tf = Affine(0.5, 0, 1000.0, 0, -0.5, 2000.0)
+    rows, cols = np.mgrid[0:40, 0:40]
+    dsm = 0.1 * (cols * 0.5)                    # rises 0.1 m per metre eastwards
+    n = fusion.dsm_normals(np.array([[1010.0, 1990.0, 0.0]]), dsm, tf)[0]
+    assert np.allclose(n, np.array([-0.1, 0, 1]) / np.linalg.norm([-0.1, 0, 1]), atol=1e-5)
+
+
+def _box_scene(rng):
+    """Ground plane, two perpendicular walls and a slanted roof: all six DoF observable."""
+    pts = [np.c_[rng.uniform(0, 40, (4000, 2)), np.zeros(4000)],
+           np.c_[rng.uniform(0, 40, 2000), np.full(2000, 30.0), rng.uniform(0, 10, 2000)],
+           np.c_[np.full(2000, 35.0), rng.uniform(0, 30, 2000), rng.uniform(0, 10, 2000)]]
+    xy = rng.uniform(5, 20, (2000, 2))
+    pts.append(np.c_[xy, 10 + 0.3 * xy[:, 0]])
+    nrm = [np.tile([0, 0, 1.0], (4000, 1)), np.tile([0, 1.0, 0], (2000, 1)), np.tile([1.0, 0, 0], (2000, 1)),
+           np.tile(np.array([-0.3, 0, 1.0]) / np.linalg.norm([-0.3, 0, 1]), (2000, 1))]
+    return np.vstack(pts) + np.array([500000.0, 4400000.0, 200.0]), np.vstack(nrm)
+
+
+def test_point_to_plane_icp_recovers_a_small_motion():
+    rng = np.random.default_rng(3)
+    dst, nrm = _box_scene(rng)
+    truth = SE3(rotation_from_axis_angle(np.radians([0.5, -0.4, 2.0])), np.array([1.2, -0.8, 0.5]))
+    src_true = _box_scene(np.random.default_rng(4))[0]
+    mu = src_true.mean(0)
+    # the source is the true cloud moved by the inverse motion (about its centroid)
+    inv = truth.inverse()
+    src = (src_true - mu) @ inv.R.T + inv.t + mu
+    res = icp.point_to_plane(src, dst, nrm, max_distance_m=5.0, iterations=50)
+    back = res.transform.apply(src)
+    assert np.sqrt(np.mean(np.sum((back - src_true) ** 2, axis=1))) < 0.05
+    assert res.rmse_m < 0.05

@@ -1,0 +1,88 @@
+"""The register stage end to end on the small bench's stage-isolated inputs, and its
+bad-input paths (no buildings, degenerate cloud): exit-2 errors, nothing half-written."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from crossview.bench import cache_root
+from crossview.config import ExecutorConfig
+from crossview.errors import InputError
+from crossview.executor import Executor
+from crossview.pipeline import STAGES, run_stage
+from crossview.workspace import Workspace
+
+
+@pytest.fixture(scope="module")
+def small_ws(tmp_path_factory):
+    world = cache_root() / "small-0" / "world"
+    if not (world / "truth" / "synth.json").exists():
+        pytest.skip("small bench world not generated (crossview bench register --scene small)")
+    from crossview.synthetic import isolated
+
+    root = tmp_path_factory.mktemp("reg") / "ws"
+    for part in ("inputs", "truth"):
+        shutil.copytree(world / part, root / part)
+    shutil.copy2(world / "config.yaml", root / "config.yaml")
+    ws = Workspace(root)
+    with Executor(None, ExecutorConfig()) as ex:
+        isolated.prepare_for("register", ws, "small", 0, ex)
+    return ws
+
+
+def _run(ws):
+    with Executor(None, ExecutorConfig()) as ex:
+        return run_stage(STAGES["register"], ws, ws.load_config(), ex)
+
+
+def test_register_small_end_to_end(small_ws):
+    from crossview.evaluation.stage import evaluate_registration
+    from crossview.io.pointcloud import SOURCE_GROUND, SOURCE_SATELLITE, read_las
+    from crossview.registration import bench
+
+    rep = _run(small_ws)
+    for name in ("transforms.json", "ground_registered.las", "fused.las", "trajectory_utm.tum",
+                 "trajectory_utm_icp.tum", "cameras", "buildings_over.geojson", "buildings_ground.geojson"):
+        assert small_ws.registration(name).exists(), name
+    assert rep.counts["segments_matched"] >= 0.7 * rep.counts["segments_total"]
+    assert rep.counts["pose_refinement_skipped"] == 1          # the bench model has cameras only
+    fused = read_las(small_ws.registration("fused.las"))
+    assert set(np.unique(fused.source)) == {SOURCE_SATELLITE, SOURCE_GROUND}
+    reg = read_las(small_ws.registration("ground_registered.las"))
+    assert reg.visibility is not None and reg.visibility.ids.size > 0
+    gj = json.loads(small_ws.registration("buildings_over.geojson").read_text())
+    lon, lat = np.array(gj["features"][0]["geometry"]["coordinates"][0]).T
+    assert -180 <= lon.min() and lon.max() <= 180 and -90 <= lat.min() and lat.max() <= 90
+    metrics = evaluate_registration(small_ws)
+    assert metrics["rmse_m"] < 1.5
+    extra = bench.extra(small_ws, None, False)
+    assert extra["registration.point_rmse_m"] < 1.5
+
+
+def test_register_refuses_a_dsm_without_buildings(small_ws, tmp_path):
+    from crossview.io.raster import Raster, read_raster, write_raster
+
+    ws = Workspace(tmp_path / "flat")
+    shutil.copytree(small_ws.root / "satellite", ws.root / "satellite")
+    shutil.copytree(small_ws.root / "ground", ws.root / "ground")
+    r = read_raster(ws.satellite("dsm.tif"), bands=1)
+    flat = np.full(np.asarray(r.data).squeeze().shape, 200.0, np.float32)
+    write_raster(ws.satellite("dsm.tif"), Raster(flat, r.transform, r.crs, float("nan"), ("height",)))
+    with pytest.raises(InputError, match="no buildings"):
+        _run(ws)
+    assert not ws.registration("transforms.json").exists()
+
+
+def test_register_refuses_a_degenerate_ground_cloud(small_ws, tmp_path):
+    from crossview.io.pointcloud import read_las, write_las
+
+    ws = Workspace(tmp_path / "line")
+    shutil.copytree(small_ws.root / "satellite", ws.root / "satellite")
+    shutil.copytree(small_ws.root / "ground", ws.root / "ground")
+    c = read_las(ws.ground("dense.las"))
+    t = np.linspace(0, 1, len(c))
+    write_las(ws.ground("dense.las"), type(c)(np.c_[t, 2 * t, 3 * t], c.rgb, c.normals, c.source, c.visibility))
+    with pytest.raises(InputError, match="degenerate"):
+        _run(ws)
+    assert not ws.registration("fused.las").exists()
