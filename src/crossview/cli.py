@@ -234,8 +234,8 @@ def cmd_demo(args) -> int:
         return 0
     rc = cmd_run(argparse.Namespace(workspace=args.dir, scheduler=None, force=False),
                  stages=list(PIPELINE_ORDER), strict=False)
-    report = args.dir.resolve() / "evaluation" / "report.html"
-    print(f"report: {report}" if report.exists() else "no report yet: the evaluation stage is not built")
+    if not (args.dir.resolve() / "evaluation" / "report.html").exists():
+        print("no report yet: the evaluation stage is not built")
     return rc
 
 

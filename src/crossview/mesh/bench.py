@@ -1,4 +1,15 @@
-"""Bench-only mesh metrics: throughput and façade recall in the band the ground cameras saw."""
+"""Bench-only mesh metrics: throughput and façade recall in the band the ground cameras saw.
+
+Two façade recalls are reported. `facade_recall` is measured on the truth façade
+area a ground camera actually saw: rays through a pixel grid of every registered
+image are cast against the truth mesh, and the truth façade samples within
+SEEN_RADIUS_M of a first hit no further than SEEN_RANGE_M from its camera count.
+That is the issue's "band the ground cameras saw": the back of a building, or a
+wall behind another one, is not in it. `facade_recall_proxy` is the older purely
+geometric band (every façade face within BAND_RADIUS_M horizontally and
+BAND_HEIGHT_M above a camera), kept for comparison with earlier numbers; it counts
+occluded walls no ray of the cloud could reach.
+"""
 from __future__ import annotations
 
 import json
@@ -6,8 +17,11 @@ import json
 import numpy as np
 
 FACADE_MAX_NZ = 0.3        # |n_z| below this: a vertical (façade) face of the truth mesh
-BAND_RADIUS_M = 30.0       # horizontal distance to the nearest ground camera
-BAND_HEIGHT_M = 12.0       # above the camera
+BAND_RADIUS_M = 30.0       # proxy band: horizontal distance to the nearest ground camera
+BAND_HEIGHT_M = 12.0       # proxy band: above the camera
+SEEN_RANGE_M = 40.0        # first hits further than this from the camera are not "seen"
+SEEN_PIXEL_STRIDE = 8      # one ray every this many pixels (≈ 0.3 m apart at 40 m for fx ~ 1000)
+SEEN_RADIUS_M = 0.5        # a truth sample this close to a seen hit is seen
 
 
 def facade_band(ref_v: np.ndarray, ref_f: np.ndarray, cam_xyz: np.ndarray) -> tuple[np.ndarray, callable]:
@@ -25,6 +39,49 @@ def facade_band(ref_v: np.ndarray, ref_f: np.ndarray, cam_xyz: np.ndarray) -> tu
         return (d <= BAND_RADIUS_M) & (p[:, 2] <= cam_xyz[k, 2] + BAND_HEIGHT_M)
 
     return facade, region
+
+
+def seen_facade_region(ref_v: np.ndarray, ref_f: np.ndarray, model, to_local) -> tuple[np.ndarray, callable]:
+    """(façade faces of the truth, mask of the points near a façade hit of some camera ray).
+
+    `model` is the COLMAP model of the ground cameras (UTM poses), `to_local` maps
+    UTM to the truth mesh's frame. Lens distortion is ignored: it moves rays by a
+    few pixels, far below the ray spacing.
+    """
+    from scipy.spatial import cKDTree
+
+    from crossview.synthetic.render import RayCaster
+
+    a, b, c = ref_v[ref_f[:, 0]], ref_v[ref_f[:, 1]], ref_v[ref_f[:, 2]]
+    n = np.cross(b - a, c - a)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    is_facade = np.abs(n[:, 2]) < FACADE_MAX_NZ
+    caster = RayCaster(ref_v, ref_f)
+    hits = []
+    for im in model.images:
+        K = model.cameras[im.camera_id]
+        u, v = np.meshgrid(np.arange(0.5, K.width, SEEN_PIXEL_STRIDE), np.arange(0.5, K.height, SEEN_PIXEL_STRIDE))
+        d_cam = np.stack([(u.ravel() - K.cx) / K.fx, (v.ravel() - K.cy) / K.fy, np.ones(u.size)], axis=1)
+        R, t = im.pose.R, im.pose.t
+        centre_utm = -R.T @ t
+        # Directions are rotations, the same in UTM and the truth frame (a translation apart).
+        d = d_cam @ R
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        o = np.tile(to_local(centre_utm[None])[0], (len(d), 1))
+        h = caster.cast(o, d)
+        ok = (h.tri >= 0) & (h.t <= SEEN_RANGE_M)
+        ok[ok] &= is_facade[h.tri[ok]]
+        hits.append(h.points[ok])
+    pts = np.vstack(hits) if hits else np.zeros((0, 3))
+    tree = cKDTree(pts) if len(pts) else None
+
+    def region(p: np.ndarray) -> np.ndarray:
+        if tree is None:
+            return np.zeros(len(p), bool)
+        d, _ = tree.query(p, k=1, distance_upper_bound=SEEN_RADIUS_M)
+        return np.isfinite(d)
+
+    return ref_f[is_facade], region
 
 
 def extra(ws, executor, baseline: bool) -> dict:
@@ -49,14 +106,19 @@ def extra(ws, executor, baseline: bool) -> dict:
     ref = read_mesh(ws.truth("mesh.ply"))
     est = read_mesh(ws.mesh("mesh.ply"))
     to_truth = lambda v: truth_frame.utm_to_local(LocalFrame.load(ws.mesh("offset.json")).local_to_utm(v))  # noqa: E731
-    centres, _ = camera_centres(read_colmap_model(ws.registration("cameras")))
-    facade, region = facade_band(ref.vertices, ref.faces, truth_frame.utm_to_local(centres))
-    prf = mesh_accuracy(to_truth(est.vertices), est.faces, ref.vertices, facade, cfg.evaluation.facade_tau_m,
-                        region=region)
-    out["mesh.facade_recall"] = prf.recall
+    model = read_colmap_model(ws.registration("cameras"))
+    centres, _ = camera_centres(model)
+    tau = cfg.evaluation.facade_tau_m
+    bands = {"": seen_facade_region(ref.vertices, ref.faces, model, truth_frame.utm_to_local),
+             "_proxy": facade_band(ref.vertices, ref.faces, truth_frame.utm_to_local(centres))}
+    meshes = {"": (to_truth(est.vertices), est.faces)}
     if ws.mesh("poisson.ply").exists():
         pm = read_mesh(ws.mesh("poisson.ply"))
-        pprf = mesh_accuracy(to_truth(pm.vertices), pm.faces, ref.vertices, facade, cfg.evaluation.facade_tau_m,
-                             region=region)
-        out["mesh.poisson_facade_recall"] = pprf.recall
+        meshes["poisson_"] = (to_truth(pm.vertices), pm.faces)
+    for suffix, (facade, region) in bands.items():
+        for prefix, (v, f) in meshes.items():
+            prf = mesh_accuracy(v, f, ref.vertices, facade, tau, region=region)
+            out[f"mesh.{prefix}facade_recall{suffix}"] = prf.recall
+            if not suffix and not prefix:
+                out["mesh.facade_samples_seen"] = prf.n_ref
     return out

@@ -13,13 +13,27 @@ def edge_lengths(v: np.ndarray, f: np.ndarray) -> np.ndarray:
                      np.linalg.norm(a - c, axis=1)], axis=1)
 
 
-def drop_long_edges(v: np.ndarray, f: np.ndarray, factor: float) -> np.ndarray:
+def drop_long_edges(v: np.ndarray, f: np.ndarray, factor: float, wall_max_nz: float = 0.0) -> np.ndarray:
     """Faces whose longest edge is under `factor` x the median edge: spikes and the
-    long slivers the cut leaves across unobserved gaps go."""
+    long slivers the cut leaves across unobserved gaps go.
+
+    A long face whose normal is within `wall_max_nz` of horizontal (|n_z| below it)
+    is kept all the same: it is a wall the satellite saw only as a height jump
+    between neighbouring grid cells, where the Delaunay face from the roof edge down
+    to the street is long by nature (the wall's height) but steep and only one grid
+    cell thick. The slivers the filter is for are slanted (they bridge a gap in xy)
+    or flat, so their |n_z| is larger. 0 disables the exception.
+    """
     if not len(f):
         return f
     e = edge_lengths(v, f)
-    return f[e.max(axis=1) <= factor * np.median(e)]
+    keep = e.max(axis=1) <= factor * np.median(e)
+    if wall_max_nz > 0 and not keep.all():
+        a, b, c = v[f[~keep, 0]], v[f[~keep, 1]], v[f[~keep, 2]]
+        n = np.cross(b - a, c - a)
+        nz = np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-300)
+        keep[~keep] = nz < wall_max_nz
+    return f[keep]
 
 
 def _edges(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -85,10 +99,10 @@ def taubin_smooth(v: np.ndarray, f: np.ndarray, iterations: int, lam: float = 0.
 
 
 def clean_mesh(v: np.ndarray, f: np.ndarray, max_edge_factor: float, min_component_faces: int,
-               smoothing_iterations: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+               smoothing_iterations: int = 0, wall_max_nz: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """All cleanup steps in order; returns (vertices, faces, kept vertex ids, face counts after each)."""
     counts = {"cut": int(len(f))}
-    f = drop_long_edges(v, f, max_edge_factor)
+    f = drop_long_edges(v, f, max_edge_factor, wall_max_nz)
     counts["after_long_edges"] = int(len(f))
     f = drop_nonmanifold(f)
     counts["after_nonmanifold"] = int(len(f))

@@ -25,11 +25,13 @@ class MeshParams:
     max_edge_factor: float = 8.0
     min_component_faces: int = 100
     smoothing_iterations: int = 0
+    wall_max_nz: float = 0.25
 
     @classmethod
     def from_config(cls, cfg) -> "MeshParams":
         return cls(cfg.sigma_m, cfg.alpha_vis, cfg.satellite_ray_weight, cfg.quality_lambda,
-                   cfg.max_edge_factor, cfg.min_component_faces, getattr(cfg, "smoothing_iterations", 0))
+                   cfg.max_edge_factor, cfg.min_component_faces, getattr(cfg, "smoothing_iterations", 0),
+                   cfg.wall_max_nz)
 
 
 @dataclass
@@ -87,7 +89,8 @@ def mesh_points(points: RayPoints, centres: np.ndarray, params: MeshParams, spac
         faces = cut_faces(tri.tets, tri.neighbors, inside, tri.n_data)
     with _timed(timings, "cleanup"):
         v, f, used, clean_counts = clean_mesh(points.xyz, faces, params.max_edge_factor,
-                                              params.min_component_faces, params.smoothing_iterations)
+                                              params.min_component_faces, params.smoothing_iterations,
+                                              params.wall_max_nz)
     counts = {"points": int(len(points)), "cells": int(len(tri)), "rays": w.n_rays,
               "rays_vertical": w.n_vertical, "rays_ended": w.rays_ended, "cells_visited": w.cells_visited,
               "graph_nodes": int(len(tri)), "graph_edges": n_edges, "inside_cells": n_inside_cut,

@@ -9,7 +9,7 @@ between the two tiles, which the overlap makes rare.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -73,8 +73,8 @@ def run_tile(task: TileTask) -> TileMesh:
     # Components and long edges are judged on the stitched mesh: a tile's cut-off border
     # pieces would otherwise be dropped as "tiny" in both tiles.
     local = mesh_points(task.points, task.centres,
-                        MeshParams(params.sigma, params.alpha_vis, params.satellite_ray_weight,
-                                   params.quality_lambda, np.inf, 0, 0), task.spacing)
+                        replace(params, max_edge_factor=np.inf, min_component_faces=0, smoothing_iterations=0),
+                        task.spacing)
     f = local.faces
     centroid = local.vertices[f].mean(axis=1)
     own = _in_box(centroid[:, :2], task.tile.core_lo, task.tile.core_hi, 0.0)
@@ -90,4 +90,4 @@ def stitch(points: RayPoints, parts: list[TileMesh], params: MeshParams) -> tupl
         _, first = np.unique(key, axis=0, return_index=True)
         faces = faces[np.sort(first)]
     return clean_mesh(points.xyz, faces, params.max_edge_factor, params.min_component_faces,
-                      params.smoothing_iterations)
+                      params.smoothing_iterations, params.wall_max_nz)

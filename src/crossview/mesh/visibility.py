@@ -15,7 +15,10 @@ uses (Jancosek & Pajdla 2011 refine the same model):
   point are barely penalised and noisy points do not punch holes in front of
   themselves;
 - the tetrahedron containing point + sigma * ray direction (just behind the point)
-  gets alpha_vis towards the sink (full space).
+  gets alpha_vis towards the sink (full space);
+- for a vertical (satellite) ray, the 2.5D prior of a height field: the cells
+  under the point at depths 2 sigma, 4 sigma, ... down to the bottom of the data
+  also get the ray's weight towards the sink (see `graph_weights`).
 
 Two additions that the original leaves to the setup: a surface-area term on every
 face, quality_lambda * area / spacing^2 in both directions (a minimal-surface
@@ -119,6 +122,23 @@ def graph_weights(tri: Tetrahedralization, points: RayPoints, tri_index: np.ndar
     behind = tri.locate(end_xyz + w.sigma * d, ends)
     ok = behind >= 0
     sink = np.bincount(behind[ok], weights[ok], minlength=len(tri))
+    # Satellite points sample a height field: everything under the highest point of a
+    # grid cell is matter, not only the cell a sigma behind it. Without this the big
+    # tetrahedra filling a building (no point inside it) are decided by the rays that
+    # graze them on their way to the street next to the wall: they came out free, the
+    # building hollow, the roof a thin shell and the walls missing. The column below
+    # each vertical ray's point gets full-space evidence at depths sigma * 2^k
+    # (k = 1..), down to the bottom of the data, with the ray's weight.
+    vert = np.arange(n_persp, len(ends))
+    if vert.size:
+        span = max(float(tri.points[:tri.n_data, 2].max() - tri.points[:tri.n_data, 2].min()), w.sigma)
+        depth = 2.0 * w.sigma
+        while depth <= span:
+            q = end_xyz[vert] - np.array([0.0, 0.0, depth])
+            cells = tri.locate(q, ends[vert])
+            hit = cells >= 0
+            sink += np.bincount(cells[hit], weights[vert][hit], minlength=len(tri))
+            depth *= 2.0
     if w.quality_lambda > 0:
         face = face + (w.quality_lambda / spacing ** 2) * face_areas(tri)
     top_corner = (tri.tets >= tri.n_data) & (tri.points[tri.tets, 2] >= tri.box_max[2])

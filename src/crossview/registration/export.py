@@ -93,7 +93,7 @@ def transforms_document(lf, seg, boundaries, hyp, searched, mrf, chosen, errors,
 
                 dz = float(smooth_along(np.array([s_arc]), vfit.samples_s, vfit.samples_dz,
                                         np.ones(len(vfit.samples_s)), sigma_m)[0])
-            entry.update(label=int(mrf.assign[node_of[i]]), sim2=T.to_dict(), scale=T.s,
+            entry.update(label=int(mrf.assign[node_of[i]]) if i in node_of else None, sim2=T.to_dict(), scale=T.s,
                          vertical_offset_m=dz, mean_error_m=errors[i], arc_length_m=s_arc, anchor=is_anchor)
         segs.append(entry)
     return {

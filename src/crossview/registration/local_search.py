@@ -43,6 +43,21 @@ class DistanceMap:
     def lookup(self, xy: np.ndarray, far: float = np.inf) -> np.ndarray:
         return _bilinear(self.dist, self.x0, self.y0, self.gsd, np.ascontiguousarray(xy, np.float64), far)
 
+    def nearest(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 2) nearest boundary pixel centre and (n,) distance per point (cell lookup);
+        off the grid the distance is inf and the point returned is the query itself."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        h, w = self.dist.shape
+        c = np.floor((xy[:, 0] - self.x0) / self.gsd).astype(np.int64)
+        r = np.floor((xy[:, 1] - self.y0) / self.gsd).astype(np.int64)
+        ok = (c >= 0) & (r >= 0) & (c < w) & (r < h)
+        near = xy.copy()
+        near[ok, 0] = self.near_x[r[ok], c[ok]]
+        near[ok, 1] = self.near_y[r[ok], c[ok]]
+        dist = np.full(len(xy), np.inf)
+        dist[ok] = np.linalg.norm(near[ok] - xy[ok], axis=1)
+        return near, dist
+
 
 def distance_map(boundary: np.ndarray, transform) -> DistanceMap:
     """Euclidean distance transform of a north-up boundary mask (cv2.distanceTransform)."""

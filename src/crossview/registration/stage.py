@@ -13,14 +13,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from crossview.errors import InputError
-from crossview.geometry.transforms import SE3, Sim2, Sim3, umeyama
+from crossview.geometry.transforms import SE3, Sim2, Sim3, umeyama, umeyama_2d
 from crossview.io.atomic import atomic_path, write_json
 from crossview.io.pointcloud import SOURCE_GROUND, PointCloud, read_las, write_las
 from crossview.registration import export, fusion, global_mrf, icp, pose_refine
 from crossview.registration import ground_buildings as gb
 from crossview.registration import local_search as ls
 from crossview.registration import overview_buildings as ob
-from crossview.registration.trajectory_warp import PathWarp, arc_length, consistent_anchors, nearest_arc
+from crossview.registration.trajectory_warp import (PathWarp, arc_length, consistent_anchors, fit_smooth_warp,
+                                                    nearest_arc)
 from crossview.registration.vertical import terrain_sampler, vertical_offsets
 
 MIN_GROUND_POINTS = 1000
@@ -178,29 +179,82 @@ def _cw_under(p: SE3, S: Sim3) -> SE3:
     return SE3(R, -R @ C)
 
 
-def _refit(warp: PathWarp, searched, boundaries, centroids, cq, path_s, dm, cfg):
-    """Each searched segment restarted from the blended transform at its centroid and
+def _refit(warp: PathWarp, candidates, boundaries, centroids, cq, path_s, dm, cfg):
+    """Each candidate segment restarted from the blended transform at its centroid and
     polished on its own boundary together with its neighbours' (within the blend
     scale, where the drift is negligible): one wall alone leaves the slide along
     itself and the rotation weakly fixed. The outliers of the MRF step thus come
-    back consistent with their neighbours, and the warp is rebuilt from all of them."""
+    back consistent with their neighbours, and segments the local search found no
+    hypothesis for get the one their neighbours imply (the smoothness prior of the
+    MRF, applied after the fact) -- kept only when their own boundary then lies on
+    the over-view boundaries, so nothing is forced."""
     chosen, errors = {}, {}
-    cen = centroids[searched]
+    candidates = np.asarray(candidates, np.int64)
+    cen = centroids[candidates]
     s_of = nearest_arc(cen, cq[:, :2], path_s)
-    for node, i in enumerate(searched):
+    for node, i in enumerate(candidates):
         pred = warp.at(s_of[node:node + 1], cen[node:node + 1])[0]
-        near = searched[np.linalg.norm(cen - cen[node], axis=1) <= cfg.blend_sigma_m]
+        near = candidates[np.linalg.norm(cen - cen[node], axis=1) <= cfg.blend_sigma_m]
         pts = np.concatenate([boundaries[j] for j in near])
         T = ls.refine_sim2(pts, pred, dm, with_scale=True, scale_tolerance=cfg.scale_tolerance)
         chosen[int(i)] = T
         errors[int(i)] = float(np.mean(np.minimum(dm.lookup(T(boundaries[i])), 5.0)))
-    matched = [int(i) for i in searched if errors[int(i)] <= cfg.max_mean_error_m]
-    if not matched:
-        return chosen, errors, matched, warp
-    mass = np.array([len(boundaries[i]) for i in matched], np.float64)
-    new = PathWarp(nearest_arc(centroids[matched], cq[:, :2], path_s), [chosen[i] for i in matched], mass,
-                   cfg.blend_sigma_m)
-    return chosen, errors, matched, new
+    ok = [int(i) for i in candidates if errors[int(i)] <= cfg.max_mean_error_m]
+    return chosen, errors, ok
+
+
+def _segment_samples(ids, point_segment, q, point_frame, per_segment: int):
+    """Up to per_segment points of each segment (a fixed stride, deterministic)."""
+    order = np.argsort(point_segment, kind="stable")
+    ps = point_segment[order]
+    idx, grp = [], []
+    for i in ids:
+        a, b = np.searchsorted(ps, [i, i + 1])
+        sel = order[a:b][:: max(1, (b - a) // per_segment)]
+        idx.append(sel)
+        grp.append(np.full(len(sel), i))
+    return np.concatenate(idx), np.concatenate(grp)
+
+
+def _smooth_warp(ids, errors, chosen, point_segment, q, point_frame, cq, path_s, dm, cfg):
+    """The per-camera warp: a SmoothWarp in arc length fitted to where the accepted
+    segments' transforms put their points, every point at its first camera's arc
+    length, a segment weighted by how well it lies on the over-view boundaries;
+    then polished directly on the distance map (non-rigid ICP along the path), so
+    the evidence of all the segments, not their individual fits, decides."""
+    idx, grp = _segment_samples(ids, point_segment, q, point_frame, cfg.warp_points_per_segment)
+    f = point_frame[idx]
+    s, xy = path_s[f], q[idx, :2]
+    c = cq[:, :2].mean(axis=0)
+    target = np.empty_like(xy)
+    for i in ids:
+        sel = grp == i
+        target[sel] = chosen[i](xy[sel])
+    wts = np.array([1.0 / (errors[i] + cfg.warp_error_floor_m) for i in ids])
+    kw = dict(spacing_m=cfg.warp_node_spacing_m, smoothness=cfg.warp_smoothness, inlier_m=cfg.d_th_m,
+              reject_m=cfg.anchor_max_shift_m)
+    sw, kept = fit_smooth_warp(s, c, xy, target, grp, path_s[-1], group_weight=wts, **kw)
+    for _ in range(cfg.warp_icp_rounds):
+        y = sw.apply(s, xy)
+        near, dist = dm.nearest(y)
+        ok = np.isin(grp, np.asarray(ids)[kept]) & (dist < cfg.d_th_m * 1.5)
+        if ok.sum() < 10:
+            break
+        sw, k2 = fit_smooth_warp(s[ok], c, xy[ok], near[ok], grp[ok], path_s[-1],
+                                 group_weight=None, **kw)
+    return sw, kept
+
+
+def _robust_warp(ok, chosen, boundaries, centroids, cq, path_s, cfg):
+    """Anchors that agree with the blend of the others (leave-one-out) and the warp
+    through them; a wrong building bends the path around it otherwise."""
+    m = np.array(ok, np.int64)
+    anchor_s = nearest_arc(centroids[m], cq[:, :2], path_s)
+    mass = np.array([len(boundaries[i]) for i in m], np.float64)
+    keep = consistent_anchors(anchor_s, [chosen[i] for i in m], centroids[m], mass, cfg.blend_sigma_m,
+                              cfg.anchor_max_shift_m, np.radians(cfg.theta_th_deg) / 2)
+    warp = PathWarp(anchor_s[keep], [chosen[i] for i in m[keep]], mass[keep], cfg.blend_sigma_m)
+    return m, anchor_s, mass, keep, warp
 
 
 def run(ctx) -> None:
@@ -279,21 +333,8 @@ def run(ctx) -> None:
                          ws.ground("dense.las"))
 
     with rep.phase("trajectory_warp"):
-        m = np.array(matched)
-        anchor_s = nearest_arc(seg.centroids[m], cq[:, :2], path_s)
-        mass = np.array([len(boundaries[i]) for i in m], np.float64)
-        keep = consistent_anchors(anchor_s, [chosen[i] for i in m], seg.centroids[m], mass, cfg.blend_sigma_m,
-                                  cfg.anchor_max_shift_m, np.radians(cfg.theta_th_deg) / 2)
-        warp = PathWarp(anchor_s[keep], [chosen[i] for i in m[keep]], mass[keep], cfg.blend_sigma_m)
-        chosen, errors, matched, warp = _refit(warp, searched, boundaries, seg.centroids, cq, path_s, dm, cfg)
-        m = np.array(matched)
-        anchor_s = nearest_arc(seg.centroids[m], cq[:, :2], path_s)
-        keep = np.ones(len(m), bool)
-        frame_sim2 = warp.at(path_s, cq[:, :2])
-    rep.counts["anchors"] = int(keep.sum())
-    rep.counts["segments_matched"] = len(matched)
-
-    with rep.phase("vertical"):
+        # Each point is mapped with the camera that first saw it: the warp is fitted
+        # on the same footing, every point at its own camera's arc length.
         first = _first_views(inp.ground)
         point_frame = _id_to_frame(first, inp.model, centres, log, rep)
         lost = point_frame < 0
@@ -301,6 +342,48 @@ def run(ctx) -> None:
             from scipy.spatial import cKDTree
 
             point_frame[lost] = cKDTree(cq[:, :2]).query(q[lost, :2])[1]
+        m, anchor_s, mass, keep, warp = _robust_warp(matched, chosen, boundaries, seg.centroids, cq, path_s, cfg)
+        # Every segment, searched or not, is re-fitted from the warp, the outliers
+        # among the re-fitted ones are dropped again (a re-fit can slide along a
+        # wall onto the wrong building), and the warp rebuilt; a second round
+        # starts from the cleaner warp.
+        for _ in range(cfg.refit_rounds):
+            chosen, errors, ok = _refit(warp, np.arange(seg.count), boundaries, seg.centroids, cq, path_s, dm,
+                                        cfg)
+            if not ok:
+                break
+            m, anchor_s, mass, keep, warp = _robust_warp(ok, chosen, boundaries, seg.centroids, cq, path_s, cfg)
+        good = [int(i) for i in m[keep] if errors[int(i)] <= cfg.anchor_max_error_m]
+        if not good:
+            good = [int(i) for i in m[keep]]
+        sw, kept = _smooth_warp(good, errors, chosen, seg.point_segment, q, point_frame, cq, path_s, dm, cfg)
+        matched = [i for i, k in zip(good, kept) if k]
+        frame_sim2 = sw.at(path_s)
+        # A matched segment's reported transform is what the warp does to its points
+        # (each from its own camera): the warp pools all the segments' evidence, so
+        # a short wall's weakly fixed rotation is not what is reported or applied.
+        # The other segments (no hypothesis, or dropped as anchors) get the warp's
+        # transform too, and count as matched when their boundary then lies on the
+        # over-view boundaries within the seed's 2 m; the rest stay unmatched.
+        idx, grp = _segment_samples(range(seg.count), seg.point_segment, q, point_frame,
+                                    cfg.warp_points_per_segment)
+        y = sw.apply(path_s[point_frame[idx]], q[idx, :2])
+        for i in range(seg.count):
+            sel = grp == i
+            if sel.sum() < 3:
+                continue
+            chosen[i] = umeyama_2d(q[idx[sel], :2], y[sel], with_scale=True)
+            errors[i] = float(np.mean(np.minimum(dm.lookup(chosen[i](boundaries[i])), 5.0)))
+        anchors = set(matched)
+        matched = [i for i in range(seg.count) if i in anchors or errors.get(i, np.inf) <= cfg.max_mean_error_m]
+        m = np.array(matched, np.int64)
+        anchor_s = nearest_arc(seg.centroids[m], cq[:, :2], path_s)
+        mass = np.array([len(boundaries[i]) for i in m], np.float64)
+        keep = np.isin(m, list(anchors))
+    rep.counts["anchors"] = int(keep.sum())
+    rep.counts["segments_matched"] = len(matched)
+
+    with rep.phase("vertical"):
         flat = [T.to_sim3(0.0) for T in frame_sim2]
         g_idx = np.flatnonzero(is_ground & (np.abs(hag) < 0.3))
         g_map, _ = _apply_per_frame(q[g_idx], None, point_frame[g_idx], flat)

@@ -126,3 +126,128 @@ def consistent_anchors(s: np.ndarray, transforms: list[Sim2], centroids: np.ndar
             break
         keep[worst] = False
     return keep
+
+
+def _hat(s_query: np.ndarray, nodes: np.ndarray):
+    """Linear-interpolation weights of queries on sorted nodes: (index of the left node, fraction)."""
+    q = np.clip(np.asarray(s_query, np.float64), nodes[0], nodes[-1])
+    j = np.clip(np.searchsorted(nodes, q, side="right") - 1, 0, max(len(nodes) - 2, 0))
+    if len(nodes) == 1:
+        return j, np.zeros(len(q))
+    return j, np.clip((q - nodes[j]) / (nodes[j + 1] - nodes[j]), 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class SmoothWarp:
+    """A per-camera Sim2 that varies piecewise linearly in arc length:
+    map_xy = A(s) (xy - origin) + u(s), with A = [[a, -b], [b, a]] (scale and rotation).
+    The drift of a reconstruction makes A and u smooth in s (u'' is about twice the
+    rotation drift rate: millimetres per node), whereas the mapped camera position
+    follows every bend of the path; so the smoothness prior is put on A and u about
+    a fixed origin near the path (which also keeps the numbers small: map
+    coordinates are hundreds of kilometres from zero)."""
+
+    nodes: np.ndarray          # (K,) arc lengths
+    ab: np.ndarray             # (K, 2)
+    u: np.ndarray              # (K, 2)
+    origin: np.ndarray         # (2,) levelled xy
+
+    def params(self, s_query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        j, f = _hat(s_query, self.nodes)
+        k = np.minimum(j + 1, len(self.nodes) - 1)
+        ab = (1 - f)[:, None] * self.ab[j] + f[:, None] * self.ab[k]
+        u = (1 - f)[:, None] * self.u[j] + f[:, None] * self.u[k]
+        return ab, u
+
+    def at(self, s_query: np.ndarray) -> list[Sim2]:
+        """One Sim2 per query arc length."""
+        s_query = np.atleast_1d(np.asarray(s_query, np.float64))
+        ab, u = self.params(s_query)
+        out = []
+        for i in range(len(s_query)):
+            s = float(np.hypot(*ab[i]))
+            th = float(np.arctan2(ab[i, 1], ab[i, 0]))
+            out.append(Sim2(s, th, u[i] - s * rot2(th) @ self.origin))
+        return out
+
+    def apply(self, s: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """Map points xy seen from cameras at arc lengths s."""
+        ab, u = self.params(s)
+        d = np.asarray(xy, np.float64) - self.origin
+        return np.stack([ab[:, 0] * d[:, 0] - ab[:, 1] * d[:, 1] + u[:, 0],
+                         ab[:, 1] * d[:, 0] + ab[:, 0] * d[:, 1] + u[:, 1]], axis=1)
+
+
+def fit_smooth_warp(s: np.ndarray, origin: np.ndarray, xy: np.ndarray, target: np.ndarray, group: np.ndarray,
+                    length: float, *, spacing_m: float, smoothness: float, inlier_m: float, reject_m: float,
+                    group_weight: np.ndarray | None = None, rounds: int = 4) -> tuple[SmoothWarp, np.ndarray]:
+    """Least-squares SmoothWarp (about origin) taking points xy, seen from cameras at
+    arc lengths s, onto target, with a second-difference prior on the node
+    parameters: the drift of a reconstruction is smooth along its path, so a wrong
+    or noisy segment cannot kink the path on its own, and between or beyond the
+    segments the warp continues linearly rather than jumping. The prior is in metres
+    (A's differences times spacing_m) and scaled with the data per node, so
+    `smoothness` does not depend on how many points there are. Robust by groups
+    (segments): a group whose mean residual exceeds inlier_m is down-weighted,
+    beyond reject_m dropped; group_weight (G,), in the order of the
+    sorted group ids, scales each group on top. Returns the warp and the (G,) mask of kept groups."""
+    from scipy.sparse import coo_matrix, vstack
+
+    s = np.asarray(s, np.float64)
+    origin = np.asarray(origin, np.float64).reshape(2)
+    d = np.asarray(xy, np.float64) - origin
+    target = np.asarray(target, np.float64)
+    k = max(2, int(np.ceil(length / spacing_m)) + 1)
+    nodes = np.linspace(0.0, max(length, 1e-6), k)
+    j, f = _hat(s, nodes)
+    n = len(s)
+    # Unknown vector: [a_0..a_K, b_0..b_K, tx_0..tx_K, ty_0..ty_K].
+    rows, cols, vals = [], [], []
+    r = np.arange(n)
+    for node, wgt in ((j, 1 - f), (np.minimum(j + 1, k - 1), f)):
+        # x row: a dx - b dy + tx ; y row: b dx + a dy + ty
+        rows += [2 * r, 2 * r, 2 * r, 2 * r + 1, 2 * r + 1, 2 * r + 1]
+        cols += [node, k + node, 2 * k + node, k + node, node, 3 * k + node]
+        vals += [wgt * d[:, 0], -wgt * d[:, 1], wgt, wgt * d[:, 0], wgt * d[:, 1], wgt]
+    Adata = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(2 * n, 4 * k)).tocsr()
+    bdata = target.reshape(-1)
+    # Second differences (and a faint first-difference term so a stretch seen
+    # from a single place still has a defined slope).
+    i2 = np.arange(k - 2)
+    D2 = coo_matrix((np.tile([1.0, -2.0, 1.0], k - 2), (np.repeat(i2, 3), (i2[:, None] + [0, 1, 2]).ravel())),
+                    shape=(k - 2, k))
+    i1 = np.arange(k - 1)
+    D1 = coo_matrix((np.tile([1.0, -1.0], k - 1), (np.repeat(i1, 2), (i1[:, None] + [0, 1]).ravel())),
+                    shape=(k - 1, k))
+    from scipy.sparse import block_diag
+
+    scale = np.array([spacing_m, spacing_m, 1.0, 1.0])
+    prior = vstack([block_diag([D2 * sc for sc in scale]), 0.01 * block_diag([D1 * sc for sc in scale])]).tocsr()
+    # Targets are UTM, hundreds of kilometres out: solved about their mean.
+    mu = target.mean(axis=0) if n else np.zeros(2)
+    bdata = (target - mu).reshape(-1)
+    groups, ginv = np.unique(group, return_inverse=True)
+    base = np.ones(len(groups)) if group_weight is None else np.asarray(group_weight, np.float64)
+    gw = np.ones(len(groups))
+    P = (prior.T @ prior).toarray()
+    x = np.zeros(4 * k)
+    x[:k] = 1.0
+    for _ in range(rounds):
+        w = np.repeat((gw * base)[ginv], 2)
+        lam = smoothness * smoothness * max(w.sum() / 2, 1.0) / k
+        Aw = Adata.multiply(w[:, None]).tocsr()
+        N = (Adata.T @ Aw).toarray() + lam * P
+        x = np.linalg.solve(N + 1e-9 * np.eye(4 * k), Aw.T @ bdata)
+        res = np.linalg.norm((Adata @ x - bdata).reshape(-1, 2), axis=1)
+        gres = np.bincount(ginv, res, len(groups)) / np.maximum(np.bincount(ginv, minlength=len(groups)), 1)
+        new = np.where(gres <= inlier_m, 1.0, inlier_m / np.maximum(gres, 1e-9))
+        new[gres > reject_m] = 0.0
+        if not new.any() or np.allclose(new, gw):
+            break
+        gw = new
+    x0 = x
+    x0[2 * k:3 * k] += mu[0]
+    x0[3 * k:] += mu[1]
+    warp = SmoothWarp(nodes, np.stack([x0[:k], x0[k:2 * k]], 1), np.stack([x0[2 * k:3 * k], x0[3 * k:]], 1), origin)
+    return warp, gw > 0
