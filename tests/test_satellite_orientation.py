@@ -83,15 +83,30 @@ def test_synthetic_views_tie_points_and_bias(synth_ws):
     obs = tie_points([to_uint8(read_raster(p, bands=1).data) for p in pans])
     assert obs.shape[1] > 150
     bc = estimate_bias(rpcs, obs)
-    # SIFT localisation on these small, noisy views limits the residual (0.32 px here,
-    # 0.43 px on medium; the 0.3 px needs sub-pixel refinement of the matches)
-    assert bc.residual_before_px > 1.0 and bc.residual_after_px < 0.4, (bc.residual_before_px, bc.residual_after_px)
+    # with the NCC sub-pixel refinement of the SIFT matches: 0.25 px here, 0.30 on medium
+    assert bc.residual_before_px > 1.0 and bc.residual_after_px < 0.3, (bc.residual_before_px, bc.residual_after_px)
     truth = json.loads((root / "truth" / "satellite_views.json").read_text())["views"]
     true_b = [np.array(v["bias_px"]) for v in truth]
     # the corrections undo the carried biases up to the gauge (a common ground displacement)
     J = ground_jacobians(rpcs, rpcs[0].lon_off, rpcs[0].lat_off, rpcs[0].height_off)
     left, d = gauge_residual([b + tb for b, tb in zip(bc.b, true_b)], J)
     assert np.abs(left).max() < 0.3, left
+
+
+def test_subpixel_refinement_finds_a_known_shift():
+    from scipy.ndimage import gaussian_filter, shift
+
+    from crossview.satellite.tiepoints import refine_subpixel
+
+    rng = np.random.default_rng(0)
+    a = gaussian_filter(rng.normal(0, 1, (200, 200)), 1.5) * 100 + 500
+    b = shift(a, (0.37, -0.61), order=3, mode="nearest")           # b(y, x) = a(y - 0.37, x + 0.61)
+    pts = rng.uniform(30, 170, (50, 2))
+    guess = np.round(pts + np.array([-0.61, 0.37]))                # integer start, as after SIFT
+    xy, ok = refine_subpixel(a, b, pts, guess)
+    assert ok.mean() > 0.9
+    err = xy[ok] - (pts[ok] + np.array([-0.61, 0.37]))
+    assert np.abs(err).max() < 0.1, np.abs(err).max()
 
 
 def test_real_pair_relative_orientation(shared_data):

@@ -59,6 +59,61 @@ def match_pair(a: Features, b: Features, ratio: float = 0.8, ransac_px: float = 
     return idx[inl.ravel().astype(bool)]
 
 
+def refine_subpixel(img_a: np.ndarray, img_b: np.ndarray, xy_a: np.ndarray, xy_b: np.ndarray, *,
+                    half: int = 7, search: int = 2, min_ncc: float = 0.7) -> tuple[np.ndarray, np.ndarray]:
+    """Move each xy_b to where the patch around xy_a correlates best (NCC, parabola fit
+    to a tenth of a pixel or better); SIFT alone localises to ~0.3 px on noisy images.
+    Returns (refined xy_b, ok mask: the correlation peak is clear and inside the search)."""
+    import cv2
+
+    a = img_a.astype(np.float32)
+    b = img_b.astype(np.float32)
+    out = xy_b.astype(np.float64).copy()
+    ok = np.zeros(len(xy_a), bool)
+    H, W = a.shape
+    Hb, Wb = b.shape
+    r = half + search
+    for i, ((xa, ya), (xb, yb)) in enumerate(zip(xy_a, xy_b)):
+        ia, ja = int(round(ya)), int(round(xa))
+        ib, jb = int(round(yb)), int(round(xb))
+        if not (half <= ia < H - half and half <= ja < W - half and r <= ib < Hb - r and r <= jb < Wb - r):
+            continue
+        # sample the template at the exact (sub-pixel) SIFT position of a
+        tpl = cv2.getRectSubPix(a, (2 * half + 1, 2 * half + 1), (float(xa), float(ya)))
+        win = b[ib - r:ib + r + 1, jb - r:jb + r + 1]
+        ncc = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
+        y, x = np.unravel_index(int(np.argmax(ncc)), ncc.shape)
+        if ncc[y, x] < min_ncc or not (0 < y < ncc.shape[0] - 1 and 0 < x < ncc.shape[1] - 1):
+            continue
+
+        def vertex(m, c, p):
+            d = m - 2 * c + p
+            return 0.0 if abs(d) < 1e-9 else 0.5 * (m - p) / d
+
+        dx = vertex(ncc[y, x - 1], ncc[y, x], ncc[y, x + 1])
+        dy = vertex(ncc[y - 1, x], ncc[y, x], ncc[y + 1, x])
+        p = np.array([jb - search + x + dx, ib - search + y + dy])
+        # the parabola is biased towards whole pixels; a few Lucas-Kanade steps on
+        # gain/offset-normalised patches remove that
+        t = (tpl - tpl.mean()) / (tpl.std() + 1e-6)
+        for _ in range(4):
+            patch = cv2.getRectSubPix(b, (2 * half + 3, 2 * half + 3), (float(p[0]), float(p[1])))
+            gy, gx = np.gradient(patch)
+            core = patch[1:-1, 1:-1]
+            m, sd = core.mean(), core.std() + 1e-6
+            G = np.stack([gx[1:-1, 1:-1].ravel(), gy[1:-1, 1:-1].ravel()], axis=1) / sd
+            e = (t - (core - m) / sd).ravel()
+            step = np.linalg.lstsq(G, e, rcond=None)[0]
+            p = p + step
+            if np.abs(step).max() < 1e-3:
+                break
+        if np.abs(p - (jb, ib)).max() > search + 1:
+            continue
+        out[i] = p
+        ok[i] = True
+    return out, ok
+
+
 def _find(parent: np.ndarray, i: int) -> int:
     while parent[i] != i:
         parent[i] = parent[parent[i]]
@@ -94,10 +149,30 @@ def build_tracks(features: list[Features], matches: dict[tuple[int, int], np.nda
     return obs[:, good]
 
 
-def tie_points(images: list[np.ndarray], max_features: int = 8000, pairs: list[tuple[int, int]] | None = None
-               ) -> np.ndarray:
-    """Tracks across `images` (8-bit), matched over `pairs` (default: all pairs)."""
+def refine_tracks(images: list[np.ndarray], obs: np.ndarray) -> np.ndarray:
+    """Sub-pixel refinement of every track against its first observation; observations
+    whose correlation is not clear are dropped (then tracks left with one view)."""
+    obs = obs.copy()
+    valid = np.all(np.isfinite(obs), axis=-1)
+    first = np.argmax(valid, axis=0)
+    for k in range(len(images)):
+        for j in range(len(images)):
+            sel = np.flatnonzero((first == k) & valid[j]) if j != k else np.zeros(0, int)
+            if sel.size == 0:
+                continue
+            xy, ok = refine_subpixel(images[k], images[j], obs[k, sel], obs[j, sel])
+            obs[j, sel[ok]] = xy[ok]
+            obs[j, sel[~ok]] = np.nan
+    keep = np.all(np.isfinite(obs), axis=-1).sum(0) >= 2
+    return obs[:, keep]
+
+
+def tie_points(images: list[np.ndarray], max_features: int = 8000, pairs: list[tuple[int, int]] | None = None,
+               subpixel: bool = True, raw: list[np.ndarray] | None = None) -> np.ndarray:
+    """Tracks across `images` (8-bit), matched over `pairs` (default: all pairs);
+    the sub-pixel refinement correlates `raw` (full bit depth) when given."""
     feats = [detect(im, max_features) for im in images]
     pairs = pairs if pairs is not None else list(combinations(range(len(images)), 2))
     matches = {(i, j): match_pair(feats[i], feats[j]) for i, j in pairs}
-    return build_tracks(feats, matches)
+    obs = build_tracks(feats, matches)
+    return refine_tracks(raw if raw is not None else images, obs) if subpixel else obs
