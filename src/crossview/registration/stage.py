@@ -2,9 +2,10 @@
 
 over-view buildings (DSM top-hat, NDVI) ─┐
 ground façade segments (levelled, metric) ┴─► local exhaustive search ─► global MRF ─►
-per-segment Sim2 ─► blended along the trajectory per camera ─► vertical offset on terrain ─►
-cameras, dense points (via the camera that saw each first) ─► pose-prior BA ─► fusion;
-ICP from the same coarse start beside it.
+per-segment Sim2 ─► consistent anchors ─► every segment re-fitted from their blend, outliers
+dropped again ─► smooth per-camera warp (least squares in arc length, polished on the
+distance map) ─► vertical offset on terrain ─► cameras, dense points (via the camera that
+saw each first) ─► pose-prior BA ─► fusion; ICP from the same coarse start beside it.
 """
 from __future__ import annotations
 
@@ -179,7 +180,7 @@ def _cw_under(p: SE3, S: Sim3) -> SE3:
     return SE3(R, -R @ C)
 
 
-def _refit(warp: PathWarp, candidates, boundaries, centroids, cq, path_s, dm, cfg):
+def _refit(warp: PathWarp, candidates, boundaries, centroids, seg_arc, dm, cfg):
     """Each candidate segment restarted from the blended transform at its centroid and
     polished on its own boundary together with its neighbours' (within the blend
     scale, where the drift is negligible): one wall alone leaves the slide along
@@ -191,10 +192,13 @@ def _refit(warp: PathWarp, candidates, boundaries, centroids, cq, path_s, dm, cf
     chosen, errors = {}, {}
     candidates = np.asarray(candidates, np.int64)
     cen = centroids[candidates]
-    s_of = nearest_arc(cen, cq[:, :2], path_s)
+    s_of = seg_arc[candidates]
     for node, i in enumerate(candidates):
         pred = warp.at(s_of[node:node + 1], cen[node:node + 1])[0]
-        near = candidates[np.linalg.norm(cen - cen[node], axis=1) <= cfg.blend_sigma_m]
+        # Neighbours in space and along the path: where the path comes back, a
+        # wall seen on the other pass carries a different drift.
+        near = candidates[(np.linalg.norm(cen - cen[node], axis=1) <= cfg.blend_sigma_m)
+                          & (np.abs(s_of - s_of[node]) <= 4 * cfg.blend_sigma_m)]
         pts = np.concatenate([boundaries[j] for j in near])
         T = ls.refine_sim2(pts, pred, dm, with_scale=True, scale_tolerance=cfg.scale_tolerance)
         chosen[int(i)] = T
@@ -203,7 +207,21 @@ def _refit(warp: PathWarp, candidates, boundaries, centroids, cq, path_s, dm, cf
     return chosen, errors, ok
 
 
-def _segment_samples(ids, point_segment, q, point_frame, per_segment: int):
+def _segment_arcs(point_segment, point_frame, path_s, count, centroids, cq):
+    """Median first-view arc length of each segment's points (nearest path point if none)."""
+    out = nearest_arc(centroids, cq[:, :2], path_s)
+    sel = point_segment >= 0
+    ps, arc = point_segment[sel], path_s[point_frame[sel]]
+    order = np.lexsort((arc, ps))
+    ps, arc = ps[order], arc[order]
+    for i in range(count):
+        a, b = np.searchsorted(ps, [i, i + 1])
+        if b > a:
+            out[i] = arc[(a + b) // 2]
+    return out
+
+
+def _segment_samples(ids, point_segment, per_segment: int):
     """Up to per_segment points of each segment (a fixed stride, deterministic)."""
     order = np.argsort(point_segment, kind="stable")
     ps = point_segment[order]
@@ -222,7 +240,7 @@ def _smooth_warp(ids, errors, chosen, point_segment, q, point_frame, cq, path_s,
     length, a segment weighted by how well it lies on the over-view boundaries;
     then polished directly on the distance map (non-rigid ICP along the path), so
     the evidence of all the segments, not their individual fits, decides."""
-    idx, grp = _segment_samples(ids, point_segment, q, point_frame, cfg.warp_points_per_segment)
+    idx, grp = _segment_samples(ids, point_segment, cfg.warp_points_per_segment)
     f = point_frame[idx]
     s, xy = path_s[f], q[idx, :2]
     c = cq[:, :2].mean(axis=0)
@@ -240,16 +258,16 @@ def _smooth_warp(ids, errors, chosen, point_segment, q, point_frame, cq, path_s,
         ok = np.isin(grp, np.asarray(ids)[kept]) & (dist < cfg.d_th_m * 1.5)
         if ok.sum() < 10:
             break
-        sw, k2 = fit_smooth_warp(s[ok], c, xy[ok], near[ok], grp[ok], path_s[-1],
-                                 group_weight=None, **kw)
+        # The set of segments stays the one chosen above; only the warp moves.
+        sw, _ = fit_smooth_warp(s[ok], c, xy[ok], near[ok], grp[ok], path_s[-1], **kw)
     return sw, kept
 
 
-def _robust_warp(ok, chosen, boundaries, centroids, cq, path_s, cfg):
+def _robust_warp(ok, chosen, boundaries, centroids, seg_arc, cfg):
     """Anchors that agree with the blend of the others (leave-one-out) and the warp
     through them; a wrong building bends the path around it otherwise."""
     m = np.array(ok, np.int64)
-    anchor_s = nearest_arc(centroids[m], cq[:, :2], path_s)
+    anchor_s = seg_arc[m]
     mass = np.array([len(boundaries[i]) for i in m], np.float64)
     keep = consistent_anchors(anchor_s, [chosen[i] for i in m], centroids[m], mass, cfg.blend_sigma_m,
                               cfg.anchor_max_shift_m, np.radians(cfg.theta_th_deg) / 2)
@@ -342,17 +360,22 @@ def run(ctx) -> None:
             from scipy.spatial import cKDTree
 
             point_frame[lost] = cKDTree(cq[:, :2]).query(q[lost, :2])[1]
-        m, anchor_s, mass, keep, warp = _robust_warp(matched, chosen, boundaries, seg.centroids, cq, path_s, cfg)
+        # A segment sits along the path where its points were first seen (the median
+        # arc length of their cameras), not at the trajectory point nearest its
+        # centroid: where the path comes back past a building the two differ by
+        # the whole loop, and so does the drift.
+        seg_arc = _segment_arcs(seg.point_segment, point_frame, path_s, seg.count, seg.centroids, cq)
+        m, anchor_s, mass, keep, warp = _robust_warp(matched, chosen, boundaries, seg.centroids, seg_arc, cfg)
         # Every segment, searched or not, is re-fitted from the warp, the outliers
         # among the re-fitted ones are dropped again (a re-fit can slide along a
         # wall onto the wrong building), and the warp rebuilt; a second round
         # starts from the cleaner warp.
         for _ in range(cfg.refit_rounds):
-            chosen, errors, ok = _refit(warp, np.arange(seg.count), boundaries, seg.centroids, cq, path_s, dm,
-                                        cfg)
-            if not ok:
-                break
-            m, anchor_s, mass, keep, warp = _robust_warp(ok, chosen, boundaries, seg.centroids, cq, path_s, cfg)
+            refit = _refit(warp, np.arange(seg.count), boundaries, seg.centroids, seg_arc, dm, cfg)
+            if not refit[2]:
+                break       # nothing re-fits: keep the MRF's transforms and their warp
+            chosen, errors, ok = refit
+            m, anchor_s, mass, keep, warp = _robust_warp(ok, chosen, boundaries, seg.centroids, seg_arc, cfg)
         good = [int(i) for i in m[keep] if errors[int(i)] <= cfg.anchor_max_error_m]
         if not good:
             good = [int(i) for i in m[keep]]
@@ -365,8 +388,7 @@ def run(ctx) -> None:
         # The other segments (no hypothesis, or dropped as anchors) get the warp's
         # transform too, and count as matched when their boundary then lies on the
         # over-view boundaries within the seed's 2 m; the rest stay unmatched.
-        idx, grp = _segment_samples(range(seg.count), seg.point_segment, q, point_frame,
-                                    cfg.warp_points_per_segment)
+        idx, grp = _segment_samples(range(seg.count), seg.point_segment, cfg.warp_points_per_segment)
         y = sw.apply(path_s[point_frame[idx]], q[idx, :2])
         for i in range(seg.count):
             sel = grp == i
@@ -377,7 +399,7 @@ def run(ctx) -> None:
         anchors = set(matched)
         matched = [i for i in range(seg.count) if i in anchors or errors.get(i, np.inf) <= cfg.max_mean_error_m]
         m = np.array(matched, np.int64)
-        anchor_s = nearest_arc(seg.centroids[m], cq[:, :2], path_s)
+        anchor_s = seg_arc[m]
         mass = np.array([len(boundaries[i]) for i in m], np.float64)
         keep = np.isin(m, list(anchors))
     rep.counts["anchors"] = int(keep.sum())

@@ -1,12 +1,18 @@
 """Per-camera transforms from the per-segment ones (seed 3.3.4's "transformed poses").
 
 The ground reconstruction drifts along the path, so one similarity cannot fit it
-all: each registered segment's Sim2 holds where the segment is. A segment is
-anchored at the arc length of the trajectory position nearest its centroid, and
-every camera gets a Gaussian blend (in arc length) of the anchors' transforms.
-A blend is done on what the transforms do at the camera (its mapped position,
-rotation angle, log scale), not on raw translation vectors, which for map
-coordinates hundreds of kilometres from the origin would swing with any rotation.
+all: each registered segment's Sim2 holds where the segment is.
+
+PathWarp, the first estimate: a segment is anchored at an arc length and every
+camera gets a Gaussian blend (in arc length) of the anchors' transforms, done on
+what the transforms do at the camera (its mapped position, rotation angle, log
+scale), not on raw translation vectors, which for map coordinates hundreds of
+kilometres from the origin would swing with any rotation. It serves the
+neighbour-consistency check and the start of the per-segment re-fits.
+
+SmoothWarp, the final one: a Sim2 piecewise linear in arc length, fitted by least
+squares to the accepted segments' points (each at its own camera's arc length)
+with a smoothness prior, robust by segment, then polished on the distance map.
 """
 from __future__ import annotations
 
@@ -180,7 +186,8 @@ class SmoothWarp:
 
 def fit_smooth_warp(s: np.ndarray, origin: np.ndarray, xy: np.ndarray, target: np.ndarray, group: np.ndarray,
                     length: float, *, spacing_m: float, smoothness: float, inlier_m: float, reject_m: float,
-                    group_weight: np.ndarray | None = None, rounds: int = 4) -> tuple[SmoothWarp, np.ndarray]:
+                    group_weight: np.ndarray | None = None, translation_prior: float = 0.3,
+                    rounds: int = 4) -> tuple[SmoothWarp, np.ndarray]:
     """Least-squares SmoothWarp (about origin) taking points xy, seen from cameras at
     arc lengths s, onto target, with a second-difference prior on the node
     parameters: the drift of a reconstruction is smooth along its path, so a wrong
@@ -189,9 +196,9 @@ def fit_smooth_warp(s: np.ndarray, origin: np.ndarray, xy: np.ndarray, target: n
     (A's differences times spacing_m) and scaled with the data per node, so
     `smoothness` does not depend on how many points there are. Robust by groups
     (segments): a group whose mean residual exceeds inlier_m is down-weighted,
-    beyond reject_m dropped; group_weight (G,), in the order of the
-    sorted group ids, scales each group on top. Returns the warp and the (G,) mask of kept groups."""
-    from scipy.sparse import coo_matrix, vstack
+    beyond reject_m dropped; group_weight (G,), in the order of the sorted group
+    ids, scales each group on top. Returns the warp and the (G,) mask of kept groups."""
+    from scipy.sparse import block_diag, coo_matrix, vstack
 
     s = np.asarray(s, np.float64)
     origin = np.asarray(origin, np.float64).reshape(2)
@@ -201,17 +208,16 @@ def fit_smooth_warp(s: np.ndarray, origin: np.ndarray, xy: np.ndarray, target: n
     nodes = np.linspace(0.0, max(length, 1e-6), k)
     j, f = _hat(s, nodes)
     n = len(s)
-    # Unknown vector: [a_0..a_K, b_0..b_K, tx_0..tx_K, ty_0..ty_K].
+    # Unknown vector: [a_0..a_K, b_0..b_K, ux_0..ux_K, uy_0..uy_K].
     rows, cols, vals = [], [], []
     r = np.arange(n)
     for node, wgt in ((j, 1 - f), (np.minimum(j + 1, k - 1), f)):
-        # x row: a dx - b dy + tx ; y row: b dx + a dy + ty
+        # x row: a dx - b dy + ux ; y row: b dx + a dy + uy
         rows += [2 * r, 2 * r, 2 * r, 2 * r + 1, 2 * r + 1, 2 * r + 1]
         cols += [node, k + node, 2 * k + node, k + node, node, 3 * k + node]
         vals += [wgt * d[:, 0], -wgt * d[:, 1], wgt, wgt * d[:, 0], wgt * d[:, 1], wgt]
     Adata = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                        shape=(2 * n, 4 * k)).tocsr()
-    bdata = target.reshape(-1)
     # Second differences (and a faint first-difference term so a stretch seen
     # from a single place still has a defined slope).
     i2 = np.arange(k - 2)
@@ -220,9 +226,10 @@ def fit_smooth_warp(s: np.ndarray, origin: np.ndarray, xy: np.ndarray, target: n
     i1 = np.arange(k - 1)
     D1 = coo_matrix((np.tile([1.0, -1.0], k - 1), (np.repeat(i1, 2), (i1[:, None] + [0, 1]).ravel())),
                     shape=(k - 1, k))
-    from scipy.sparse import block_diag
-
-    scale = np.array([spacing_m, spacing_m, 1.0, 1.0])
+    # u'' is not zero under a drift (about the rotation drift rate times the path
+    # direction) while A'' is, so u's prior is the weaker one: at equal weights it
+    # bends the rotation to keep u straight.
+    scale = np.array([spacing_m, spacing_m, translation_prior, translation_prior])
     prior = vstack([block_diag([D2 * sc for sc in scale]), 0.01 * block_diag([D1 * sc for sc in scale])]).tocsr()
     # Targets are UTM, hundreds of kilometres out: solved about their mean.
     mu = target.mean(axis=0) if n else np.zeros(2)
