@@ -83,4 +83,6 @@ def refine(sparse: Path, image_transforms: dict[int, Sim3], sigma_m: float,
         if im.has_pose:
             p = im.cam_from_world()
             poses[int(iid)] = SE3(p.rotation.matrix(), np.asarray(p.translation))
-    return RefineResult(poses, f"pose-prior BA over {n_obs} observations: {summary}".splitlines()[0], n_obs)
+    cost = summary.ceres_summary
+    return RefineResult(poses, f"pose-prior BA over {n_obs} observations: {summary.termination_type.name}, "
+                               f"cost {cost.initial_cost:.3g} -> {cost.final_cost:.3g}", n_obs)
