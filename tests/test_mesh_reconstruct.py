@@ -131,3 +131,48 @@ def test_bad_inputs_give_input_errors():
     assert stats["dropped_ground_without_views"] == n
     with pytest.raises(InputError):
         mesh_points(pts, np.zeros((0, 3)), MeshParams(), 1.0)
+
+
+def test_satellite_only_block_is_solid_with_its_walls():
+    # A DSM of a 10 m block on flat ground, seen only from above: the cut closes the
+    # block with walls from the roof edge down to the street, and the long-edge
+    # cleanup must keep those long, steep faces (with wall_max_nz = 0 none survive).
+    rng = np.random.default_rng(3)
+    x, y = np.meshgrid(np.arange(0.25, 30, 0.5), np.arange(0.25, 30, 0.5))
+    block = (np.abs(x - 15) < 5) & (np.abs(y - 15) < 5)
+    z = np.where(block, 10.0, 0.0) + rng.normal(0, 0.02, x.shape)
+    xyz = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+    n = len(xyz)
+    pts, _ = prepare_points(xyz, np.zeros(n, np.uint8), np.zeros(n + 1, np.int64), np.zeros(0, np.int32),
+                            0.05, 0.5)
+    tm = mesh_points(pts, np.zeros((0, 3)), MeshParams(sigma=0.1, min_component_faces=10), 0.5)
+    v = tm.vertices[tm.faces]
+    c = v.mean(axis=1)
+    nrm = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    steep = (np.abs(nrm[:, 2]) < 0.3) & (c[:, 2] > 2) & (c[:, 2] < 8)
+    # Wall faces at mid height lie within a grid cell of the block's sides, on all four.
+    assert steep.sum() > 4 * 20
+    side = np.minimum(np.abs(np.abs(c[steep, 0] - 15) - 5), np.abs(np.abs(c[steep, 1] - 15) - 5))
+    assert side.max() < 0.6
+    for axis in (0, 1):
+        for sgn in (-1, 1):
+            assert ((sgn * (c[steep, axis] - 15) > 4.5) & (np.abs(c[steep, 1 - axis] - 15) < 5)).sum() > 10
+    # No sheet under the roof: nothing between the street and the roof inside the block.
+    inner = (np.abs(c[:, 0] - 15) < 4) & (np.abs(c[:, 1] - 15) < 4)
+    assert np.abs(c[inner, 2] - 10).max() < 0.5
+
+
+def test_long_edge_filter_keeps_steep_walls_only():
+    from crossview.mesh.cleanup import drop_long_edges
+
+    # Many short faces set the median; one tall steep face (a wall) and one long
+    # slanted one (a bridge over a gap) exceed the limit.
+    k = 50
+    v = [[2 * i + dx, dy, 0] for i in range(k) for dx, dy in ((0, 0), (1, 0), (0, 1))]
+    v += [[0.3, 0, 10], [8, 0, 6], [8, 1, 6]]
+    f = [[3 * i, 3 * i + 1, 3 * i + 2] for i in range(k)] + [[0, 1, 3 * k], [0, 3 * k + 1, 3 * k + 2]]
+    v, f = np.array(v, float), np.array(f)
+    kept = drop_long_edges(v, f, 4.0, wall_max_nz=0.1)
+    assert len(kept) == k + 1 and (kept[-1] == [0, 1, 3 * k]).all()
+    assert len(drop_long_edges(v, f, 4.0, wall_max_nz=0.0)) == k

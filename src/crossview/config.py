@@ -148,7 +148,7 @@ class MeshConfig(_Section):
     quality_lambda: float = Field(1.0, ge=0, description="surface-quality term weight")
     min_component_faces: int = Field(100, ge=0)
     max_edge_factor: float = Field(8.0, gt=1, description="drop faces with an edge over factor x median")
-    wall_max_nz: float = Field(0.25, ge=0, le=1, description="long faces steeper than this |n_z| are kept (walls)")
+    wall_max_nz: float = Field(0.1, ge=0, le=1, description="long faces steeper than this |n_z| are kept (walls)")
     smoothing_iterations: int = Field(0, ge=0, le=100, description="Taubin smoothing passes after cleanup")
     tile_size_m: float = Field(250.0, gt=10)
     tile_overlap_m: float = Field(10.0, ge=0)

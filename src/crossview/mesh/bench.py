@@ -22,6 +22,8 @@ BAND_HEIGHT_M = 12.0       # proxy band: above the camera
 SEEN_RANGE_M = 40.0        # first hits further than this from the camera are not "seen"
 SEEN_PIXEL_STRIDE = 8      # one ray every this many pixels (≈ 0.3 m apart at 40 m for fx ~ 1000)
 SEEN_RADIUS_M = 0.5        # a truth sample this close to a seen hit is seen
+EXTERIOR_DIRECTIONS = 24   # rays over the upper hemisphere that test whether a truth point is exterior
+EXTERIOR_EPS_M = 0.02      # rays start this far along their direction (off the surface itself)
 
 
 def facade_band(ref_v: np.ndarray, ref_f: np.ndarray, cam_xyz: np.ndarray) -> tuple[np.ndarray, callable]:
@@ -84,6 +86,39 @@ def seen_facade_region(ref_v: np.ndarray, ref_f: np.ndarray, model, to_local) ->
     return ref_f[is_facade], region
 
 
+def exterior_region(ref_v: np.ndarray, ref_f: np.ndarray) -> callable:
+    """Mask of the points from which some ray over the upper hemisphere escapes the truth mesh.
+
+    The synthetic truth mesh is a union of closed building blocks: it holds their
+    bottoms, the faces where two blocks of one building meet and the roofs of
+    lower blocks under upper ones. Those are inside matter and no method can
+    recover them, yet they count against recall (and are a good part of the
+    "vertical" truth area). A point is exterior when at least one of
+    EXTERIOR_DIRECTIONS rays (elevations 5-85 degrees, a golden-angle spiral of
+    azimuths) leaves the scene without a hit: streets, roofs, walls and courtyards
+    are, the inside of a building is not.
+    """
+    from crossview.synthetic.render import RayCaster
+
+    caster = RayCaster(ref_v, ref_f)
+    k = np.arange(EXTERIOR_DIRECTIONS)
+    el = np.radians(5 + 80 * (k + 0.5) / EXTERIOR_DIRECTIONS)
+    az = k * np.pi * (3 - np.sqrt(5))
+    dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+
+    def region(p: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(p), bool)
+        for d in dirs:
+            todo = np.flatnonzero(~out)
+            if not todo.size:
+                break
+            dd = np.tile(d, (todo.size, 1))
+            out[todo] = ~caster.occluded(p[todo] + EXTERIOR_EPS_M * d, dd)
+        return out
+
+    return region
+
+
 def extra(ws, executor, baseline: bool) -> dict:
     from crossview.config import Config
     from crossview.evaluation.metrics import mesh_accuracy
@@ -106,6 +141,18 @@ def extra(ws, executor, baseline: bool) -> dict:
     ref = read_mesh(ws.truth("mesh.ply"))
     est = read_mesh(ws.mesh("mesh.ply"))
     to_truth = lambda v: truth_frame.utm_to_local(LocalFrame.load(ws.mesh("offset.json")).local_to_utm(v))  # noqa: E731
+    # F-score against the exterior of the truth only (see exterior_region): precision
+    # on every estimate sample, recall on the truth samples something outside could see.
+    exterior = exterior_region(ref.vertices, ref.faces)
+    ev = {"": (to_truth(est.vertices), est.faces)}
+    if ws.mesh("poisson.ply").exists():
+        pm0 = read_mesh(ws.mesh("poisson.ply"))
+        ev["poisson_"] = (to_truth(pm0.vertices), pm0.faces)
+    for prefix, (v, f) in ev.items():
+        p_all = mesh_accuracy(v, f, ref.vertices, ref.faces, cfg.evaluation.mesh_tau_m).precision
+        r_ext = mesh_accuracy(v, f, ref.vertices, ref.faces, cfg.evaluation.mesh_tau_m, region=exterior).recall
+        out[f"mesh.{prefix}recall_exterior"] = r_ext
+        out[f"mesh.{prefix}fscore_exterior"] = 0.0 if not (p_all and r_ext) else 2 * p_all * r_ext / (p_all + r_ext)
     model = read_colmap_model(ws.registration("cameras"))
     centres, _ = camera_centres(model)
     tau = cfg.evaluation.facade_tau_m

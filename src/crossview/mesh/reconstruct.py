@@ -25,7 +25,7 @@ class MeshParams:
     max_edge_factor: float = 8.0
     min_component_faces: int = 100
     smoothing_iterations: int = 0
-    wall_max_nz: float = 0.25
+    wall_max_nz: float = 0.1
 
     @classmethod
     def from_config(cls, cfg) -> "MeshParams":

@@ -18,7 +18,7 @@ uses (Jancosek & Pajdla 2011 refine the same model):
   gets alpha_vis towards the sink (full space);
 - for a vertical (satellite) ray, the 2.5D prior of a height field: the cells
   under the point at depths 2 sigma, 4 sigma, ... down to the bottom of the data
-  also get the ray's weight towards the sink (see `graph_weights`).
+  also get COLUMN_WEIGHT x the ray's weight towards the sink (see `graph_weights`).
 
 Two additions that the original leaves to the setup: a surface-area term on every
 face, quality_lambda * area / spacing^2 in both directions (a minimal-surface
@@ -51,6 +51,10 @@ from crossview.mesh.raywalk import accumulate_rays
 
 SKY_PRIOR = 1e-3     # fraction of alpha_vis: free-space prior of the cells touching the box's top corners
 UNSEEN_PRIOR = 1e-4  # fraction of alpha_vis: full-space prior of every cell
+# fraction of a vertical ray's weight given to each cell of the column under its point:
+# enough to fill the inside of a building no ray crosses, well below the free-space
+# evidence of the street rays that cross the big tetrahedra straddling a wall.
+COLUMN_WEIGHT = 0.1
 MAX_STEPS = 20000
 
 
@@ -128,7 +132,7 @@ def graph_weights(tri: Tetrahedralization, points: RayPoints, tri_index: np.ndar
     # graze them on their way to the street next to the wall: they came out free, the
     # building hollow, the roof a thin shell and the walls missing. The column below
     # each vertical ray's point gets full-space evidence at depths sigma * 2^k
-    # (k = 1..), down to the bottom of the data, with the ray's weight.
+    # (k = 1..), down to the bottom of the data, with COLUMN_WEIGHT x the ray's weight.
     vert = np.arange(n_persp, len(ends))
     if vert.size:
         span = max(float(tri.points[:tri.n_data, 2].max() - tri.points[:tri.n_data, 2].min()), w.sigma)
@@ -137,7 +141,7 @@ def graph_weights(tri: Tetrahedralization, points: RayPoints, tri_index: np.ndar
             q = end_xyz[vert] - np.array([0.0, 0.0, depth])
             cells = tri.locate(q, ends[vert])
             hit = cells >= 0
-            sink += np.bincount(cells[hit], weights[vert][hit], minlength=len(tri))
+            sink += np.bincount(cells[hit], COLUMN_WEIGHT * weights[vert][hit], minlength=len(tri))
             depth *= 2.0
     if w.quality_lambda > 0:
         face = face + (w.quality_lambda / spacing ** 2) * face_areas(tri)
