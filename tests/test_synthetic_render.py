@@ -104,3 +104,28 @@ def test_large_tiles_render_the_same_city():
     za = a.caster.heights_from_above(xs, ys)
     zb = b.caster.heights_from_above(xs, ys)
     assert np.isfinite(za).all() and np.allclose(za, zb, atol=1e-6)
+
+
+def test_exterior_faces_drop_what_no_one_can_see():
+    from crossview.synthetic.render import exterior_faces
+
+    ground = trimesh.creation.box(extents=(100, 100, 1))
+    ground.apply_translation([0, 0, -0.5])
+    house = trimesh.creation.box(extents=(10, 10, 6))       # walls go 1 m into the ground
+    house.apply_translation([0, 0, 2.0])
+    inner = trimesh.creation.box(extents=(2, 2, 2))         # sealed inside the house
+    inner.apply_translation([0, 0, 2.0])
+    m = trimesh.util.concatenate([ground, house, inner])
+    rc = RayCaster(m.vertices, m.faces)
+    keep = exterior_faces(rc)
+    c = m.triangles_center
+    n = rc.face_normals
+    assert not keep[len(ground.faces) + len(house.faces):].any()            # the sealed box
+    top_of_ground = (np.abs(c[:, 2]) < 1e-6) & (n[:, 2] > 0.99)
+    under_house = top_of_ground & (np.abs(c[:, 0]) < 5) & (np.abs(c[:, 1]) < 5)
+    assert not keep[under_house].any() and keep[top_of_ground & ~under_house].mean() > 0.9
+    roof = (np.abs(c[:, 2] - 5.0) < 1e-6) & (n[:, 2] > 0.99)
+    walls = (np.abs(n[:, 2]) < 1e-6) & (np.abs(c[:, 0]) <= 5.01) & (np.abs(c[:, 1]) <= 5.01) & (c[:, 2] > 0)
+    idx = np.arange(len(c))
+    house_faces = (idx >= len(ground.faces)) & (idx < len(ground.faces) + len(house.faces))
+    assert keep[roof].all() and keep[walls & house_faces].all()

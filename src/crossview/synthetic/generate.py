@@ -25,6 +25,7 @@ from crossview.workspace import Workspace
 
 log = logging.getLogger("crossview.synth")
 
+TRUTH_VERSION = 2               # 2: the truth mesh keeps only faces visible from outside
 SAT_BLOCK_ROWS = 256            # a multiple of MS_FACTOR
 FRAMES_PER_TASK = 40
 DSM_GSD = 0.5
@@ -166,7 +167,8 @@ def main(args) -> int:
 def generate(root: Path, scene: str, seed: int, executor: Executor) -> dict:
     ws = Workspace(root)
     marker = ws.truth("synth.json")
-    want = {"scene": scene, "seed": seed, "crossview_version": __version__}
+    # TRUTH_VERSION: bumped when the written world changes, so cached bench worlds regenerate
+    want = {"scene": scene, "seed": seed, "crossview_version": __version__, "truth_version": TRUTH_VERSION}
     if marker.exists():
         got = json.loads(marker.read_text())
         if {k: got.get(k) for k in want} == want:

@@ -119,3 +119,43 @@ def shade(caster: RayCaster, hits: Hits, albedo: AlbedoFn, light: Lighting, band
     a = albedo(p, nrm, hits.tri[idx])
     out[idx] = (a * (direct + sky)[:, None]).astype(np.float32)
     return out
+
+
+def hemisphere_directions(n: int) -> np.ndarray:
+    """n unit vectors spread evenly over the upper hemisphere (Fibonacci lattice)."""
+    i = np.arange(n) + 0.5
+    z = 1 - i / n
+    phi = i * np.pi * (3 - np.sqrt(5))
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def exterior_faces(caster: RayCaster, n_dirs: int = 32, offset_m: float = 0.05) -> np.ndarray:
+    """Faces that can be seen from outside the scene: from a point just off the face on
+    its outward side (the city's meshes are oriented), at least one ray over the
+    hemisphere around the normal escapes without heading under the world (d_z > -0.2:
+    near-horizontal rays may leave past the edge, steeper ones would only pass under the
+    terrain sheet). Terrain under buildings, buried wall bottoms and faces sealed inside
+    stacked blocks fail: no camera or LiDAR can see them, so the truth leaves them out."""
+    tri = caster.vertices[caster.faces]
+    centroid = tri.mean(axis=1)
+    n = caster.face_normals
+    base = hemisphere_directions(n_dirs)
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(np.broadcast_to(z, n.shape), n)            # rotation axis * sin, from +z to n
+    c = n[:, 2]
+    out = np.zeros(len(tri), bool)
+    todo = np.arange(len(tri))
+    for d0 in base:
+        if todo.size == 0:
+            break
+        vv, cc = v[todo], c[todo]
+        k = 1.0 / np.maximum(1.0 + cc, 1e-9)
+        d = d0 + np.cross(vv, d0) + np.cross(vv, np.cross(vv, d0)) * k[:, None]   # Rodrigues
+        down = cc < -0.999999                                 # normal straight down: mirror
+        d[down] = d0 * np.array([1.0, 1.0, -1.0])
+        o = centroid[todo] + n[todo] * offset_m
+        esc = ~caster.occluded(o, d) & (d[:, 2] > -0.2)
+        out[todo[esc]] = True
+        todo = todo[~esc]
+    return out

@@ -55,8 +55,13 @@ def write_truth_dsm(ws: Workspace, world, grid, gsd: float) -> dict:
 def write_truth_scene(ws: Workspace, world, views) -> None:
     from crossview.io.mesh import Mesh, write_mesh
 
+    from crossview.synthetic.render import RayCaster, exterior_faces
+
     v, f = world.mesh()
-    write_mesh(ws.truth("mesh.ply"), Mesh(v, f))
+    # the reference surface is what can be seen from outside (hidden terrain under
+    # buildings and sealed faces would count as "missed" by any reconstruction)
+    keep = exterior_faces(RayCaster(v, f))
+    write_mesh(ws.truth("mesh.ply"), Mesh(v, f[keep]))
     world.frame.save(ws.truth("frame.json"))
     write_json(ws.truth("satellite_views.json"), {"frame": world.frame.to_dict(),
                                                  "views": [v.to_dict() for v in views]})
