@@ -49,7 +49,11 @@ def prepare(stage: str, scene: str, seed: int, executor: Executor) -> Workspace:
     from crossview.synthetic.generate import generate
     from crossview.synthetic import isolated
 
+    from crossview.synthetic.generate import is_current
+
     world_dir = cache_root() / f"{scene}-{seed}" / "world"
+    if world_dir.exists() and not is_current(world_dir, scene, seed):
+        shutil.rmtree(world_dir)              # a cache from an older generator: rebuild it
     generate(world_dir, scene, seed, executor)
     run_dir = cache_root() / f"{scene}-{seed}" / f"run-{stage}"
     if run_dir.exists():

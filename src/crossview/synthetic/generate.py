@@ -164,16 +164,28 @@ def main(args) -> int:
     return 0
 
 
+def world_marker(scene: str, seed: int) -> dict:
+    # TRUTH_VERSION is bumped when the written world changes, so cached worlds regenerate
+    return {"scene": scene, "seed": seed, "crossview_version": __version__, "truth_version": TRUTH_VERSION}
+
+
+def is_current(root: Path, scene: str, seed: int) -> bool:
+    """True when `root` holds this very world, as this version writes it."""
+    marker = Workspace(root).truth("synth.json")
+    if not marker.exists():
+        return False
+    want = world_marker(scene, seed)
+    got = json.loads(marker.read_text())
+    return {k: got.get(k) for k in want} == want
+
+
 def generate(root: Path, scene: str, seed: int, executor: Executor) -> dict:
     ws = Workspace(root)
     marker = ws.truth("synth.json")
-    # TRUTH_VERSION: bumped when the written world changes, so cached bench worlds regenerate
-    want = {"scene": scene, "seed": seed, "crossview_version": __version__, "truth_version": TRUTH_VERSION}
-    if marker.exists():
-        got = json.loads(marker.read_text())
-        if {k: got.get(k) for k in want} == want:
-            log.info("synthetic %s/%d already in %s", scene, seed, ws.root)
-            return got
+    want = world_marker(scene, seed)
+    if is_current(root, scene, seed):
+        log.info("synthetic %s/%d already in %s", scene, seed, ws.root)
+        return json.loads(marker.read_text())
     if ws.satellite_images() or ws.ground_videos() or ws.ground_frames():
         raise InputError("folder already holds inputs of another world; use an empty folder", ws.root)
     t0 = time.perf_counter()
