@@ -43,7 +43,7 @@ from crossview.geometry.transforms import Sim3, umeyama
 
 NMAD_SCALE = 1.4826  # makes the NMAD equal the standard deviation for normal errors
 
-# A placeholder CRS for grids that share one but did not name it: GDAL's warper
+# A stand-in CRS for grids that share one but did not name it: GDAL's warper
 # insists on a CRS, and with identical source and target it only resamples.
 _LOCAL_CRS_WKT = 'LOCAL_CS["crossview local",UNIT["metre",1]]'
 

@@ -184,20 +184,26 @@ def _refine(P, thetas, T0, dist, near_x, near_y, x0, y0, gsd, group, iters, gate
         for i in range(n):
             px = ct * P[i, 0] - st * P[i, 1] + tx
             py = st * P[i, 0] + ct * P[i, 1] + ty
-            u = (px - x0) / gsd - 0.5
-            v = (py - y0) / gsd - 0.5
-            if 0.0 <= u < w - 1 and 0.0 <= v < h - 1:
-                c, r = int(u), int(v)
-                fu, fv = u - c, v - r
-                d = ((1 - fu) * (1 - fv) * dist[r, c] + fu * (1 - fv) * dist[r, c + 1]
-                     + (1 - fu) * fv * dist[r + 1, c] + fu * fv * dist[r + 1, c + 1])
-                total += min(d, trunc)
-            else:
-                total += trunc
+            total += _dist_at(dist, px, py, x0, y0, gsd, trunc)
         T[k, 0] = tx
         T[k, 1] = ty
         err[k] = total / n
     return T, err
+
+
+@numba.njit(cache=True, inline="always")
+def _dist_at(dist, px, py, x0, y0, gsd, trunc):
+    """Bilinear distance-map value at map point (px, py), truncated; `trunc` outside."""
+    h, w = dist.shape
+    u = (px - x0) / gsd - 0.5
+    v = (py - y0) / gsd - 0.5
+    if 0.0 <= u < w - 1 and 0.0 <= v < h - 1:
+        c, r = int(u), int(v)
+        fu, fv = u - c, v - r
+        d = ((1 - fu) * (1 - fv) * dist[r, c] + fu * (1 - fv) * dist[r, c + 1]
+             + (1 - fu) * fv * dist[r + 1, c] + fu * fv * dist[r + 1, c + 1])
+        return min(d, trunc)
+    return trunc
 
 
 @numba.njit(cache=True, parallel=True)
@@ -205,7 +211,6 @@ def _score(P, thetas, T, centroid, dist, x0, y0, gsd, trunc):
     """Mean truncated distance of the points P (levelled frame) under each hypothesis."""
     nh = len(thetas)
     n = len(P)
-    h, w = dist.shape
     out = np.empty(nh)
     for k in numba.prange(nh):
         ct, st = np.cos(thetas[k]), np.sin(thetas[k])
@@ -215,16 +220,7 @@ def _score(P, thetas, T, centroid, dist, x0, y0, gsd, trunc):
             qy = P[i, 1] - centroid[k, 1]
             px = ct * qx - st * qy + T[k, 0]
             py = st * qx + ct * qy + T[k, 1]
-            u = (px - x0) / gsd - 0.5
-            v = (py - y0) / gsd - 0.5
-            if 0.0 <= u < w - 1 and 0.0 <= v < h - 1:
-                c, r = int(u), int(v)
-                fu, fv = u - c, v - r
-                d = ((1 - fu) * (1 - fv) * dist[r, c] + fu * (1 - fv) * dist[r, c + 1]
-                     + (1 - fu) * fv * dist[r + 1, c] + fu * fv * dist[r + 1, c + 1])
-                total += min(d, trunc)
-            else:
-                total += trunc
+            total += _dist_at(dist, px, py, x0, y0, gsd, trunc)
         out[k] = total / max(n, 1)
     return out
 
