@@ -162,6 +162,14 @@ class SE3(Sim3):
         return -self.R.T @ self.t
 
 
+def pose_under(cam_from_world: SE3, S: Sim3) -> SE3:
+    """The camera pose after the world is mapped by S: same view, centre moved by S
+    (the scale goes into the position, never into the rotation)."""
+    C = S.apply(cam_from_world.center[None])[0]
+    R = cam_from_world.R @ S.R.T
+    return SE3(R, -R @ C)
+
+
 def _umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
     """dst ≈ s R src + t in any dimension (Umeyama 1991): (R, t, s)."""
     if src.shape != dst.shape or len(src) < src.shape[1]:

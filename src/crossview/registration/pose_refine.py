@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crossview.geometry.transforms import SE3, Sim3
+from crossview.geometry.transforms import SE3, Sim3, pose_under
 
 
 @dataclass(frozen=True)
@@ -24,10 +24,6 @@ class RefineResult:
     observations: int
 
 
-def _pose_under(p: SE3, S: Sim3) -> SE3:
-    C = S.apply(p.center[None])[0]
-    R = p.R @ S.R.T
-    return SE3(R, -R @ C)
 
 
 def refine(sparse: Path, image_transforms: dict[int, Sim3], sigma_m: float,
@@ -55,7 +51,7 @@ def refine(sparse: Path, image_transforms: dict[int, Sim3], sigma_m: float,
         if not im.has_pose:
             continue
         pose = im.cam_from_world()
-        target = _pose_under(SE3(pose.rotation.matrix(), np.asarray(pose.translation)), image_transforms[iid])
+        target = pose_under(SE3(pose.rotation.matrix(), np.asarray(pose.translation)), image_transforms[iid])
         rec.frames[im.frame_id].set_cam_from_world(im.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(target.R),
                                                                                    target.t))
         prior = pycolmap.PosePrior(position=target.center, position_covariance=cov,

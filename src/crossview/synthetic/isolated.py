@@ -18,7 +18,7 @@ from affine import Affine
 
 from crossview.executor import Executor
 from crossview.geometry.pinhole import Intrinsics, PinholeCamera
-from crossview.geometry.transforms import SE3, Sim3, rotation_from_axis_angle
+from crossview.geometry.transforms import SE3, Sim3, pose_under, rotation_from_axis_angle
 from crossview.io.atomic import write_json
 from crossview.io.pointcloud import SOURCE_GROUND, SOURCE_SATELLITE, PointCloud, Visibility
 from crossview.workspace import Workspace
@@ -128,14 +128,9 @@ def distort(sample: GroundSample, drive, spec: DriftSpec, rng: np.random.Generat
     cloud = PointCloud(S.apply(xyz), sample.cloud.rgb,
                        None if normals is None else S.rotate(normals).astype(np.float32),
                        sample.cloud.source, sample.cloud.visibility)
-    return cloud, [_pose_under(p, S) for p in poses], S
+    return cloud, [pose_under(p, S) for p in poses], S
 
 
-def _pose_under(p: SE3, S: Sim3) -> SE3:
-    """cam_from_world after the world is mapped by S (scale goes into the translation)."""
-    C = S.apply(p.center[None])[0]
-    R = p.R @ S.R.T
-    return SE3(R, -R @ C)
 
 
 # -- satellite-side outputs from the truth ------------------------------------------------
