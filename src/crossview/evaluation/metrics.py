@@ -66,7 +66,9 @@ class DsmErrors:
     """Height errors e = est − ref over the cells valid in both (and inside the mask).
 
     `completeness` is the share of valid reference cells inside the mask where the
-    estimate is valid too; `error_map` holds e on the grid and NaN where not compared.
+    estimate is valid too; `within_1m` the share where it is valid and within 1 m
+    (the satellite issue's completeness); `error_map` holds e on the grid and NaN
+    where not compared.
     """
 
     rmse_m: float
@@ -76,6 +78,7 @@ class DsmErrors:
     completeness: float
     n: int
     error_map: np.ndarray
+    within_1m: float = math.nan
 
 
 def dsm_errors(est: np.ndarray, ref: np.ndarray, *, est_nodata: float | None = np.nan,
@@ -97,11 +100,12 @@ def dsm_errors(est: np.ndarray, ref: np.ndarray, *, est_nodata: float | None = n
     n_ref = int(ref_ok.sum())
     completeness = e.size / n_ref if n_ref else math.nan
     if e.size == 0:
-        return DsmErrors(math.nan, math.nan, math.nan, math.nan, completeness, 0, error_map)
+        return DsmErrors(math.nan, math.nan, math.nan, math.nan, completeness, 0, error_map,
+                         0.0 if n_ref else math.nan)
     med = np.median(e)
     return DsmErrors(float(np.sqrt(np.mean(e * e))), float(np.median(np.abs(e))),
                      float(NMAD_SCALE * np.median(np.abs(e - med))), float(e.mean()),
-                     float(completeness), int(e.size), error_map)
+                     float(completeness), int(e.size), error_map, float(np.sum(np.abs(e) < 1.0) / n_ref))
 
 
 def resample_to_grid(src: np.ndarray, src_transform: Affine, dst_transform: Affine,

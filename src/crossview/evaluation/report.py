@@ -42,6 +42,9 @@ def _dsm_figures(ws: Workspace) -> list[tuple[str, bytes]]:
         from crossview.io.pointcloud import read_las
 
         layers["combined"] = highest_per_cell(read_las(ws.registration("fused.las")).xyz, truth.transform, truth.shape)
+    if "satellite-only" in layers:          # error maps after the metrics' translation alignment
+        from crossview.evaluation.stage import align_to_reference
+        ref, _ = align_to_reference(layers["satellite-only"], ref, abs(truth.transform.a))
     figs = []
     cols = len(layers) + 1
     fig, axes = plt.subplots(1, cols, figsize=(4.2 * cols, 4))

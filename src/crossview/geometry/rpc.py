@@ -43,6 +43,12 @@ def _terms_dP(L, P, H):
                      3 * P * P, H * H, z, 2 * P * H, z])
 
 
+def _terms_dH(L, P, H):
+    z, o = np.zeros_like(L), np.ones_like(L)
+    return np.stack([z, z, z, o, z, L, P, z, z, 2 * H, P * L, z, z, 2 * L * H, z, z, 2 * P * H,
+                     L * L, P * P, 3 * H * H])
+
+
 @dataclass(frozen=True)
 class RPCModel:
     line_off: float
@@ -125,6 +131,23 @@ class RPCModel:
         col, row = self._raw(L, P, H)
         c = self.bias_A @ np.stack([col, row]) + self.bias_b[:, None]
         return c[0].reshape(shape), c[1].reshape(shape)
+
+    def project_with_jacobian(self, lon, lat, h) -> tuple[np.ndarray, np.ndarray]:
+        """Flat arrays -> (pixels (n, 2) [col, row], Jacobian (n, 2, 3) per unit lon, lat, h),
+        bias correction included: analytic, for dense triangulation."""
+        L, P, H = (a.ravel() for a in self._norm(lon, lat, h))
+        T, dT = _terms(L, P, H), (_terms_dL(L, P, H), _terms_dP(L, P, H), _terms_dH(L, P, H))
+        scales = (self.lon_scale, self.lat_scale, self.height_scale)
+        raw = np.empty((L.size, 2))
+        Jraw = np.empty((L.size, 2, 3))
+        for i, (num, den, off, sc) in enumerate(((self.samp_num, self.samp_den, self.samp_off, self.samp_scale),
+                                                 (self.line_num, self.line_den, self.line_off, self.line_scale))):
+            n, d = num @ T, den @ T
+            raw[:, i] = off + sc * n / d
+            for j in range(3):
+                Jraw[:, i, j] = sc * ((num @ dT[j]) * d - n * (den @ dT[j])) / d ** 2 / scales[j]
+        px = raw @ self.bias_A.T + self.bias_b
+        return px, np.einsum("ab,nbj->naj", self.bias_A, Jraw)
 
     def localize(self, col, row, h, *, tol_px: float = 1e-8, max_iter: int = 20) -> tuple[np.ndarray, np.ndarray]:
         """(col, row, h) -> (lon, lat): Newton on the analytic Jacobian, all points at once."""

@@ -56,33 +56,34 @@ def _initial_height(rpcs: list[RPCModel], obs: np.ndarray, valid: np.ndarray, st
     return best_h
 
 
-def triangulate(rpcs: list[RPCModel], obs: np.ndarray, *, iterations: int = 10) -> Triangulation:
-    """obs (K, n, 2) pixel observations, NaN where an image does not see the point."""
+def triangulate(rpcs: list[RPCModel], obs: np.ndarray, *, iterations: int = 10,
+                initial: np.ndarray | None = None) -> Triangulation:
+    """obs (K, n, 2) pixel observations, NaN where an image does not see the point.
+    `initial` (n, 3) lon/lat/h skips the height search (dense matching has a good guess)."""
     obs = np.asarray(obs, np.float64)
     K, n, _ = obs.shape
     valid = np.all(np.isfinite(obs), axis=-1)
     nv = valid.sum(0)
-    h = _initial_height(rpcs, np.where(valid[..., None], obs, 0.0), valid)
-    first = np.argmax(valid, axis=0)
-    lon = np.empty(n)
-    lat = np.empty(n)
-    for k in range(K):
-        sel = first == k
-        if sel.any():
-            lon[sel], lat[sel] = rpcs[k].localize(obs[k, sel, 0], obs[k, sel, 1], h[sel])
     r0 = rpcs[0]
     scale = np.array([r0.lon_scale, r0.lat_scale, r0.height_scale])
-    x = np.stack([lon, lat, h], axis=1)
+    if initial is not None:
+        x = np.asarray(initial, np.float64).copy()
+    else:
+        h = _initial_height(rpcs, np.where(valid[..., None], obs, 0.0), valid)
+        first = np.argmax(valid, axis=0)
+        lon = np.empty(n)
+        lat = np.empty(n)
+        for k in range(K):
+            sel = first == k
+            if sel.any():
+                lon[sel], lat[sel] = rpcs[k].localize(obs[k, sel, 0], obs[k, sel, 1], h[sel])
+        x = np.stack([lon, lat, h], axis=1)
     o = np.where(valid[..., None], obs, 0.0)
     for _ in range(iterations):
-        pred = _project_all(rpcs, *x.T)
+        both = [r.project_with_jacobian(*x.T) for r in rpcs]
+        pred = np.stack([b[0] for b in both])
         res = np.where(valid[..., None], o - pred, 0.0)                # (K, n, 2)
-        J = np.empty((K, n, 2, 3))
-        for j in range(3):
-            dx = np.zeros(3)
-            dx[j] = 1e-6 * scale[j]
-            J[..., j] = (_project_all(rpcs, *(x + dx).T) - pred) / dx[j]
-        J = np.where(valid[..., None, None], J, 0.0)
+        J = np.where(valid[..., None, None], np.stack([b[1] for b in both]), 0.0)
         JtJ = np.einsum("knai,knaj->nij", J, J) + np.eye(3) * 1e-12
         Jtr = np.einsum("knai,kna->ni", J, res)
         step = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]

@@ -1,0 +1,34 @@
+"""Points to a height grid: the median height of the points in each cell.
+
+The median (not the mean) because a cell on a building edge receives points from
+the roof and the ground; not the max, because isolated matching blunders above the
+surface would win every cell they fall in.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def median_grid(rows: np.ndarray, cols: np.ndarray, z: np.ndarray, shape: tuple[int, int],
+                min_points: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(heights float32 with NaN where empty, point counts) on a (rows, cols) grid;
+    points with a negative row or col are ignored."""
+    H, W = shape
+    ok = (rows >= 0) & (cols >= 0) & (rows < H) & (cols < W) & np.isfinite(z)
+    idx = rows[ok].astype(np.int64) * W + cols[ok]
+    zz = z[ok]
+    out = np.full(H * W, np.nan, np.float32)
+    count = np.zeros(H * W, np.int32)
+    if idx.size == 0:
+        return out.reshape(shape), count.reshape(shape)
+    order = np.lexsort((zz, idx))
+    idx, zz = idx[order], zz[order]
+    starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
+    n = np.diff(np.r_[starts, idx.size])
+    lo = zz[starts + (n - 1) // 2]
+    hi = zz[starts + n // 2]
+    cells = idx[starts]
+    keep = n >= min_points
+    out[cells[keep]] = (0.5 * (lo + hi))[keep]
+    count[cells] = n
+    return out.reshape(shape), count.reshape(shape)
