@@ -34,10 +34,27 @@ def test_dsm_metrics_known_answer(tmp_path):
     r = run_cli("evaluate", tmp_path)
     assert r.returncode == 0, r.stderr
     m = json.loads((tmp_path / "evaluation" / "metrics.json").read_text())
-    assert m["satellite"]["dsm_rmse_m"] == pytest.approx(1.0, abs=1e-4)
-    assert m["satellite"]["dsm_median_abs_m"] == pytest.approx(1.0, abs=1e-4)
-    assert m["satellite"]["dsm_nmad_m"] == pytest.approx(0.0, abs=1e-4)
-    assert m["satellite"]["completeness"] == pytest.approx(0.5, abs=1e-6)
+    # a constant offset is the RPCs' pointing error: aligned away, and reported
+    assert m["satellite"]["dsm_offset_m"] == pytest.approx([0.0, 0.0, 1.0], abs=1e-2)
+    assert m["satellite"]["dsm_rmse_unaligned_m"] == pytest.approx(1.0, abs=1e-4)
+    assert m["satellite"]["dsm_rmse_m"] == pytest.approx(0.0, abs=2e-2)
+    assert m["satellite"]["dsm_nmad_m"] == pytest.approx(0.0, abs=2e-2)
+    assert m["satellite"]["coverage"] == pytest.approx(0.5, abs=0.01)
+    assert m["satellite"]["completeness"] == pytest.approx(0.5, abs=0.01)     # within 1 m after alignment
+
+
+def test_dsm_alignment_recovers_a_horizontal_shift(tmp_path):
+    z = _truth_dsm(tmp_path)
+    est = np.full_like(z, np.nan)
+    est[:, 3:] = z[:, :-3] - 0.5                     # 3 cells east, 0.5 m low
+    est[::7, ::5] += 4.0                             # blunders stay blunders
+    write_raster(tmp_path / "satellite" / "dsm.tif", Raster(est.astype(np.float32), T, "EPSG:32617", float("nan")))
+    assert run_cli("evaluate", tmp_path).returncode == 0
+    m = json.loads((tmp_path / "evaluation" / "metrics.json").read_text())["satellite"]
+    cell = T.a
+    assert m["dsm_offset_m"] == pytest.approx([3 * cell, 0.0, -0.5], abs=0.05)
+    assert m["dsm_median_abs_m"] < 0.05 and 0.1 < m["dsm_rmse_m"] < 1.5
+    assert m["completeness"] == pytest.approx(1 - 1 / 35, abs=0.03)
     page = (tmp_path / "evaluation" / "report.html").read_text()
     assert "data:image/png;base64," in page and 'src="http' not in page
     assert (tmp_path / "evaluation" / "figures" / "dsm_errors.png").exists()
@@ -55,7 +72,7 @@ def test_dsm_on_another_grid_is_resampled(tmp_path):
     run_cli("evaluate", tmp_path)
     m = json.loads((tmp_path / "evaluation" / "metrics.json").read_text())
     ref_err = np.sqrt(np.mean((200.0 - z[1:-1, 1:-1]) ** 2))
-    assert m["satellite"]["dsm_rmse_m"] == pytest.approx(ref_err, rel=0.02)
+    assert m["satellite"]["dsm_rmse_unaligned_m"] == pytest.approx(ref_err, rel=0.02)
 
 
 def test_trajectory_under_known_sim3_has_zero_ate(tmp_path):

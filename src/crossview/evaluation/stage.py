@@ -44,21 +44,43 @@ def _truth_dsm(ws: Workspace):
     return r
 
 
+def align_to_reference(est: np.ndarray, ref: np.ndarray, cell_m: float, search_m: float = 6.0):
+    """The reference moved onto the estimate by the 3D translation that fits best, as DSM
+    benchmarks do (IARPA MVS, Bosch et al. 2016): without ground control an RPC-only DSM
+    is offset by the images' common pointing error, which no matcher can see. Returns
+    (moved reference, (dx, dy, dz) in metres of the estimate relative to the truth)."""
+    from crossview.satellite.coregister import apply_shift, estimate_shift
+
+    s = estimate_shift(est, ref, int(np.ceil(search_m / cell_m)))
+    if not np.isfinite(s.cost_m):
+        return ref, (0.0, 0.0, 0.0)
+    return apply_shift(ref, s.dx_cells, s.dy_cells, s.dz_m), (s.dx_cells * cell_m, -s.dy_cells * cell_m, s.dz_m)
+
+
 def evaluate_satellite(ws: Workspace, truth) -> dict:
+    """DSM errors after the translation alignment (`align_to_reference`); the offset and
+    the unaligned RMSE are reported beside them. Completeness: cells within 1 m."""
     from crossview.evaluation.metrics import dsm_errors
 
     out: dict = {}
     if truth is None or not ws.satellite("dsm.tif").exists():
         return out
     ref = truth.data.astype(np.float64)
-    e = dsm_errors(_dsm_on_truth_grid(ws.satellite("dsm.tif"), truth), ref)
+    cell = abs(truth.transform.a)
+
+    def errors(path):
+        est = _dsm_on_truth_grid(path, truth)
+        moved, offset = align_to_reference(est, ref, cell)
+        return dsm_errors(est, moved), offset, dsm_errors(est, ref)
+
+    e, offset, raw = errors(ws.satellite("dsm.tif"))
     out.update(dsm_rmse_m=e.rmse_m, dsm_median_abs_m=e.median_abs_m, dsm_nmad_m=e.nmad_m,
-               completeness=e.completeness)
+               completeness=e.within_1m, coverage=e.completeness, dsm_offset_m=[round(v, 3) for v in offset],
+               dsm_rmse_unaligned_m=raw.rmse_m)
     median = ws.satellite("dsm_median.tif")
     if median.exists():
-        out["median_fusion_rmse_m"] = dsm_errors(_dsm_on_truth_grid(median, truth), ref).rmse_m
-    pair_rmse = [dsm_errors(_dsm_on_truth_grid(p, truth), ref).rmse_m
-                 for p in sorted(ws.stage_dir("satellite").glob("pair_*/dsm.tif"))]
+        out["median_fusion_rmse_m"] = errors(median)[0].rmse_m
+    pair_rmse = [errors(p)[0].rmse_m for p in sorted(ws.stage_dir("satellite").glob("pair_*/dsm.tif"))]
     if pair_rmse:
         out["best_pair_rmse_m"] = float(np.nanmin(pair_rmse))
     return out
@@ -150,7 +172,9 @@ def evaluate_combined(ws: Workspace, truth) -> dict:
     combined = highest_per_cell(cloud.xyz, truth.transform, truth.shape)
     sat = _dsm_on_truth_grid(ws.satellite("dsm.tif"), truth)
     both = np.isfinite(combined) & np.isfinite(sat)
-    ref = truth.data.astype(np.float64)
+    # the ground cloud is registered to the satellite DSM, so both carry its absolute
+    # offset: one alignment, found on the satellite DSM, serves both
+    ref, _ = align_to_reference(sat, truth.data.astype(np.float64), abs(truth.transform.a))
     return {"dsm_rmse_m": dsm_errors(combined, ref, mask=both).rmse_m,
             "satellite_dsm_rmse_m": dsm_errors(sat, ref, mask=both).rmse_m}
 
