@@ -4,8 +4,9 @@ Each pair's RPCs share one bias correction, but what is left of it (and of any
 pair-specific error) moves a pair's DSM as a whole. The shift (dx, dy) is searched
 exhaustively on the cell lattice within +- the configured radius, refined to a
 fraction of a cell by a parabola through the cost minimum, and dz is the median
-height difference at that shift. The cost is the median absolute deviation of the
-height differences: robust to the cells where one pair is simply wrong.
+height difference at that shift. The cost is the mean absolute deviation of the
+height differences, each clipped at 2 m: robust to the cells where one pair is
+simply wrong.
 """
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import shift as nd_shift
+
+
+CLIP_M = 2.0
 
 
 @dataclass(frozen=True)
@@ -32,7 +36,9 @@ def _cost(ref: np.ndarray, mov: np.ndarray, dy: int, dx: int, min_overlap: int) 
     if diff.size < min_overlap:
         return np.inf, 0.0, int(diff.size)
     med = float(np.median(diff))
-    return float(np.median(np.abs(diff - med))), med, int(diff.size)
+    # mean of the clipped deviations: as robust as a median to wrong cells, but smooth
+    # in the shift, so the parabola through its minimum finds the sub-cell optimum
+    return float(np.mean(np.minimum(np.abs(diff - med), CLIP_M))), med, int(diff.size)
 
 
 def estimate_shift(ref: np.ndarray, mov: np.ndarray, radius_cells: int, *, subsample: int = 2,

@@ -14,10 +14,11 @@ height at every q of a (2r+1)^2 window, weighted
 
 the height is the weighted median of the candidates (robust to the pairs that are
 wrong at p: occlusions, shadows, fattened edges), polished by the weighted mean of
-the candidates within 2 height_sigma of it. A cell is kept when candidates from at
-least `min_support` different pairs agree within height_sigma, so holes of one
-pair are filled by the others or by similar-looking neighbours, and cells nobody
-supports stay nodata.
+the candidates within 2 height_sigma of it. A cell is kept when some pair has a
+height there and candidates from at least `min_support` different pairs agree
+within height_sigma. Cells no pair measured stay nodata: filling them from
+similar-looking neighbours was measured to add more error (occlusions and shadows
+next to buildings) than cells.
 """
 from __future__ import annotations
 
@@ -72,7 +73,11 @@ def _adaptive(stack, guide, r, inv2c, inv2s, hsig, min_support):
                             wv[n] = w
                             kv[n] = k
                             n += 1
-            if n == 0:
+            own = False
+            for k in range(K):
+                if np.isfinite(stack[k, i, j]):
+                    own = True
+            if n == 0 or not own:
                 continue
             order = np.argsort(hv[:n])
             half = 0.5 * wv[:n].sum()

@@ -15,7 +15,7 @@ from crossview.config import SgmConfig
 from crossview.geometry.geodesy import lonlat_to_utm, utm_to_lonlat
 from crossview.geometry.rpc import RPCModel
 from crossview.satellite.grid import Grid, Tile
-from crossview.satellite.rasterize import median_grid
+from crossview.satellite.rasterize import fill_small_holes, median_grid
 from crossview.satellite.rectify import TileRectification, rectify_tile, source_window, warp
 
 
@@ -32,6 +32,7 @@ class PairTileTask:
     sgm: SgmConfig
     matcher: str = "sgm"              # "sgm" (ours) or "sgbm" (OpenCV's, the baseline)
     max_residual_px: float = 1.0
+    max_slope_deg: float = 70.0
 
 
 @dataclass
@@ -84,6 +85,35 @@ def rectified_tile(task: PairTileTask) -> RectifiedTile:
     return RectifiedTile(rect, left, right, lm, rm)
 
 
+def steep_points(x: np.ndarray, y: np.ndarray, e: np.ndarray, n: np.ndarray, h: np.ndarray,
+                 shape: tuple[int, int], max_slope_deg: float) -> np.ndarray:
+    """Points on a surface steeper than max_slope_deg with an image neighbour: façades.
+
+    An off-nadir view sees walls; their points are right in 3D but in a DSM (the top
+    surface seen from above) they fall on either side of the footprint edge and lift
+    the ground cells outside it. Slope is measured between each point and its right
+    and lower neighbours in the rectified image, in metres.
+    """
+    H, W = shape
+    maps = [np.full(shape, np.nan) for _ in range(3)]
+    for m, v in zip(maps, (e, n, h)):
+        m[y, x] = v
+    E, N, Z = maps
+    out = np.zeros(shape, bool)
+    tan = np.tan(np.radians(max_slope_deg))
+    for dy, dx in ((0, 1), (1, 0)):
+        a = np.s_[0:H - dy, 0:W - dx]
+        b = np.s_[dy:H, dx:W]
+        dxy = np.hypot(E[b] - E[a], N[b] - N[a])
+        dz = np.abs(Z[b] - Z[a])
+        with np.errstate(invalid="ignore"):
+            s = dz > tan * np.maximum(dxy, 0.05)
+        s &= np.isfinite(dz)
+        out[a] |= s
+        out[b] |= s
+    return out[y, x]
+
+
 def matcher(name: str):
     if name == "sgbm":
         from crossview.satellite.sgbm_baseline import match_sgbm
@@ -104,18 +134,22 @@ def run_pair_tile(task: PairTileTask) -> PairTileResult:
     t["match"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     pts = disparity_points(rt.rect, m.disparity, task.left_rpc, task.right_rpc)
-    good = np.isfinite(pts.residual_px) & (pts.residual_px < task.max_residual_px)
-    e, n = lonlat_to_utm(pts.lon[good], pts.lat[good], task.grid.epsg)
-    z = pts.h[good]
+    e_all, n_all = lonlat_to_utm(pts.lon, pts.lat, task.grid.epsg)
+    steep = steep_points(pts.x.astype(int), pts.y.astype(int), e_all, n_all, pts.h, m.disparity.shape,
+                         task.max_slope_deg)
+    good = np.isfinite(pts.residual_px) & (pts.residual_px < task.max_residual_px) & ~steep
+    e, n, z = e_all[good], n_all[good], pts.h[good]
     rows, cols = task.grid.cell_of(e, n)
     r0, r1, c0, c1 = task.tile.core
     inside = (rows >= r0) & (rows < r1) & (cols >= c0) & (cols < c1)
     dsm, _ = median_grid(rows[inside] - r0, cols[inside] - c0, z[inside], (r1 - r0, c1 - c0))
+    dsm = fill_small_holes(dsm)
     xi = pts.x[good][inside].astype(int)
     yi = pts.y[good][inside].astype(int)
     t["triangulate"] = time.perf_counter() - t0
     counts = {"pixels": int(rt.left_mask.sum()), "matched": int(np.isfinite(m.disparity).sum()),
-              "points": int(inside.sum()), "rejected_residual": int((~good).sum()),
+              "points": int(inside.sum()), "rejected_steep": int(steep.sum()),
+              "rejected_residual": int((~good).sum() - steep.sum()),
               "evaluations": int(m.evaluations), "match_seconds": float(m.seconds),
               "d_min": rt.rect.d_min, "d_max": rt.rect.d_max,
               "vertical_residual_px": rt.rect.vertical_residual_px,

@@ -32,3 +32,19 @@ def median_grid(rows: np.ndarray, cols: np.ndarray, z: np.ndarray, shape: tuple[
     out[cells[keep]] = (0.5 * (lo + hi))[keep]
     count[cells] = n
     return out.reshape(shape), count.reshape(shape)
+
+
+def fill_small_holes(grid: np.ndarray, min_neighbours: int = 4) -> np.ndarray:
+    """Empty cells with at least `min_neighbours` of their 8 neighbours set take the
+    neighbours' median. Points sampled at the image's pixel pitch leave about a third
+    of same-sized cells empty by aliasing alone; this closes those, not real gaps."""
+    H, W = grid.shape
+    pad = np.pad(grid.astype(np.float32), 1, constant_values=np.nan)
+    nb = np.stack([pad[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
+                   for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
+    n = np.isfinite(nb).sum(axis=0)
+    hole = ~np.isfinite(grid) & (n >= min_neighbours)
+    out = grid.copy()
+    if hole.any():
+        out[hole] = np.nanmedian(nb[:, hole], axis=0)
+    return out
