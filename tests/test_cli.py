@@ -60,7 +60,7 @@ def test_workspace_without_inputs(tmp_path):
 
 def test_empty_satellite_folder(tmp_path):
     ws, d = _sat_ws(tmp_path)
-    _assert_one_line_error(run_cli("run", ws, "--scheduler", "sync"), "no inputs")
+    _assert_one_line_error(run_cli("run", ws, "--scheduler", "sync"), "no satellite images")
 
 
 def test_tiff_without_rpc(tmp_path):

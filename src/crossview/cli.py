@@ -144,7 +144,7 @@ def cmd_run(args, stages: list[str] | None = None, force: bool = False, strict: 
         with Executor(getattr(args, "scheduler", None), cfg.executor) as ex:
             need = tuple(n for n in ("satellite", "ground") if n in names and STAGES[n].built)
             if any(n in names for n in ("satellite", "ground")):
-                inspect_workspace(ws, ex, need=need)
+                inspect_workspace(ws, ex, need=need, tolerate_bad_images=True)
             result = run_pipeline(ws, cfg, ex, names, force=force or getattr(args, "force", False))
         _print_outcomes(result, ws)
         if result.not_built:

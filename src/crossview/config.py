@@ -34,7 +34,7 @@ class PairRankingConfig(_Section):
 
 
 class SgmConfig(_Section):
-    census_window: int = Field(7, ge=3, le=15, description="odd window side of the census cost")
+    census_window: int = Field(5, ge=3, le=15, description="odd window side of the census cost")
     paths: Literal[8, 16] = 8
     p1: float = Field(10.0, gt=0, description="penalty for |d - d'| = 1")
     p2: float = Field(120.0, gt=0, description="penalty for larger disparity jumps")
@@ -44,6 +44,12 @@ class SgmConfig(_Section):
     tile_size_px: int = Field(1024, ge=128, le=8192)
     tile_overlap_px: int = Field(64, ge=0, le=1024)
     disparity_margin_px: float = Field(8.0, ge=0)
+    census_smooth_px: float = Field(0.8, ge=0, le=5, description="Gaussian sigma applied before the census transform")
+    p2_gamma: float = Field(6.0, ge=0, description="P2 shrinks across edges: P2 * g / (g + |dI|) on 0..255; 0 = fixed P2")
+    subpixel_method: Literal["parabola", "equiangular"] = "equiangular"
+    level_margin_px: float = Field(3.0, ge=0, description="+- search margin around the upsampled coarser disparity")
+    speckle_size_px: int = Field(400, ge=0, description="max area of a removed disparity speckle (full resolution)")
+    speckle_diff_px: float = Field(1.0, gt=0, description="max disparity step inside one speckle region")
 
 
 class FusionConfig(_Section):
@@ -52,6 +58,8 @@ class FusionConfig(_Section):
     color_sigma: float = Field(12.0, gt=0, description="ortho colour similarity scale (DN)")
     height_sigma_m: float = Field(1.0, gt=0)
     min_support: int = Field(2, ge=1, description="pair DSMs that must agree for a cell")
+    photo_consistency: bool = Field(True, description="multi-view NCC picks among disagreeing pair heights")
+    min_ncc: float = Field(0.2, ge=-1, le=1, description="a cell's best height scoring below this is dropped")
 
 
 class SatelliteConfig(_Section):
@@ -75,6 +83,13 @@ class BundleConfig(_Section):
     loss: Literal["cauchy", "huber", "soft_l1", "trivial"] = "cauchy"
     loss_scale_px: float = Field(1.0, gt=0)
     gps_sigma_m: float = Field(5.0, gt=0, description="weak GPS prior when gps.csv exists")
+    local_intrinsics: bool = Field(False, description="the local BA also refines the intrinsics (its fixed "
+                                   "keyframes cannot follow them, so off by default)")
+    focal_min_rotation_deg: float = Field(15.0, ge=0, description="focal is refined once the keyframes' "
+                                          "viewing directions span this much (forward motion alone cannot fix it)")
+    local_iterations: int = Field(10, ge=1)
+    full_iterations: int = Field(20, ge=1)
+    final_iterations: int = Field(50, ge=1, description="the full BA closing a segment")
 
 
 class DenseGroundConfig(_Section):
@@ -89,11 +104,13 @@ class GroundConfig(_Section):
     max_frames: int | None = Field(None, ge=2)
     features: Literal["orb", "sift"] = "orb"
     n_features: int = Field(3000, ge=100)
-    focal_guess_px: float | None = Field(None, gt=0, description="default: 0.8 x image width, or EXIF")
+    focal_guess_px: float | None = Field(None, gt=0, description="default: EXIF, else 0.5 x image width (90 deg HFOV)")
     init_min_parallax_deg: float = Field(1.0, gt=0)
     search_window_px: float = Field(20.0, gt=0, description="projection-guided search radius")
     min_tracked: int = Field(50, ge=6, description="below this a frame falls back to PnP-RANSAC")
     keyframe_min_ratio: float = Field(0.9, gt=0, le=1, description="new keyframe when tracked/ref below this")
+    keyframe_min_gap: int = Field(3, ge=1, description="frames between keyframes at least (unless tracking fails)")
+    keyframe_max_gap: int = Field(10, ge=2, description="new keyframe at the latest after this many frames")
     ransac_px: float = Field(2.0, gt=0)
     bundle: BundleConfig = BundleConfig()
     dense: DenseGroundConfig = DenseGroundConfig()
@@ -145,6 +162,14 @@ class MeshConfig(_Section):
     sigma_m: float = Field(0.3, gt=0, description="soft-visibility depth scale")
     alpha_vis: float = Field(32.0, gt=0, description="weight of one ray (Labatut 2009)")
     satellite_ray_weight: float = Field(1.0, gt=0)
+    satellite_sigma_m: float | None = Field(None, gt=0, description="vertical noise of the satellite points; "
+                                            "default: estimated from the data")
+    satellite_median_radius: int = Field(1, ge=0, le=5, description="satellite heights: median over this many "
+                                         "grid cells around (0: none)")
+    height_prior: float = Field(4.0, ge=0, description="height-field full/free prior, x alpha_vis (0: none)")
+    height_margin_m: float | None = Field(None, gt=0, description="no height-field prior within this of the DSM; "
+                                          "default: 3 x satellite sigma, at least a grid cell")
+    height_radius_cells: int = Field(1, ge=0, le=10, description="min/max window of the height-field prior")
     quality_lambda: float = Field(1.0, ge=0, description="surface-quality term weight")
     min_component_faces: int = Field(100, ge=0)
     max_edge_factor: float = Field(8.0, gt=1, description="drop faces with an edge over factor x median")
@@ -165,6 +190,14 @@ class TextureConfig(_Section):
     local_poisson: bool = True
     atlas_size: int = Field(4096, ge=256, le=16384)
     glb: bool = True
+    max_views: int = Field(300, ge=1, description="ground frames used at most (every n-th registered frame)")
+    view_stride: int | None = Field(None, ge=1, description="use every n-th registered frame; default: from max_views")
+    min_visible_fraction: float = Field(0.75, gt=0, le=1, description="a view is a candidate for a face it sees this much of")
+    max_candidates: int = Field(8, ge=1, le=64, description="best views per face kept for the MRF")
+    outlier_sigma: float = Field(30.0, gt=0, description="photo-consistency: colour scale (8-bit) of the mean-shift")
+    adjustment_smoothness: float = Field(0.1, gt=0, description="global adjustment: weight of the in-patch smoothness")
+    poisson_strip_px: int = Field(16, ge=1, le=256, description="width of the border strip of the local Poisson editing")
+    max_face_edge_m: float | None = Field(4.0, gt=0, description="longer faces are split before texturing (None: never)")
 
 
 class EvaluationConfig(_Section):

@@ -7,6 +7,7 @@ naming the file, so `crossview run` fails fast with exit code 2 and writes nothi
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +21,8 @@ from crossview.io.imagery_meta import Acquisition, read_acquisition
 from crossview.io.rpc_files import read_rpc
 from crossview.io.video import VideoInfo, probe_video, read_frame
 from crossview.workspace import Workspace
+
+log = logging.getLogger("crossview.inputs")
 
 
 @dataclass(frozen=True)
@@ -130,14 +133,46 @@ def inspect_ground(ws: Workspace) -> GroundInput | None:
     return GroundInput(infos, tuple(frames), size, gps)
 
 
-def inspect_workspace(ws: Workspace, executor: Executor, *, need: tuple[str, ...] = ()) -> InputSummary:
-    """All inputs; `need` names sources that must exist ('satellite', 'ground')."""
+def inspect_or_reason(path: Path) -> SatelliteImageInfo | str:
+    """`inspect_satellite_image`, or why the image cannot be used (an executor task)."""
+    try:
+        return inspect_satellite_image(path)
+    except InputError as err:
+        return err.message
+
+
+def inspect_satellite_images(paths: list[Path], executor: Executor
+                             ) -> tuple[list[SatelliteImageInfo], dict[str, str]]:
+    """The usable images, and file name -> problem for the others."""
+    infos, dropped = [], {}
+    for p, r in zip(paths, executor.map(inspect_or_reason, paths, desc="satellite images", unit="img")):
+        if isinstance(r, str):
+            dropped[p.name] = r
+        else:
+            infos.append(r)
+    return infos, dropped
+
+
+def inspect_workspace(ws: Workspace, executor: Executor, *, need: tuple[str, ...] = (),
+                      tolerate_bad_images: bool = False) -> InputSummary:
+    """All inputs; `need` names sources that must exist ('satellite', 'ground').
+    With `tolerate_bad_images`, unusable satellite images are logged and skipped (the
+    satellite stage drops them) as long as two usable ones remain."""
     if not ws.root.is_dir():
         raise InputError("workspace folder not found", ws.root)
     sat_paths = ws.satellite_images()
     if ws.satellite_inputs.is_dir() and not sat_paths and "satellite" in need:
         raise InputError("no satellite images (*.tif, *.ntf, *.jp2)", ws.satellite_inputs)
-    satellite = tuple(executor.map(inspect_satellite_image, sat_paths, desc="satellite images", unit="img"))
+    if tolerate_bad_images:
+        infos, dropped = inspect_satellite_images(sat_paths, executor)
+        if dropped and len(infos) < 2 and "satellite" in need:
+            raise InputError(f"fewer than two usable images ({len(infos)}; "
+                             + "; ".join(f"{k}: {v}" for k, v in dropped.items()) + ")", ws.satellite_inputs)
+        for name, why in dropped.items():
+            log.warning("inputs: %s is not usable: %s", name, why)
+        satellite = tuple(infos)
+    else:
+        satellite = tuple(executor.map(inspect_satellite_image, sat_paths, desc="satellite images", unit="img"))
     ground = inspect_ground(ws)
     if not satellite and ground is None:
         raise InputError("no inputs: expected inputs/satellite/*.tif and/or inputs/ground/ (video or frames/)",

@@ -12,8 +12,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from crossview.errors import InputError
-from crossview.inputs import SatelliteImageInfo, inspect_satellite_image
+from crossview.inputs import SatelliteImageInfo
 
 
 @dataclass(frozen=True)
@@ -32,21 +31,6 @@ class Inventory:
 def _key(path: Path) -> str:
     stem = re.sub(r"(?i)(^|[_\-.])(pan|p|ms|mul|m)($|[_\-.])", r"\1\3", path.stem)
     return stem.strip("_-.") or path.stem
-
-
-def inspect_all(paths: list[Path], executor) -> tuple[list[SatelliteImageInfo], dict[str, str]]:
-    def safe(p):
-        try:
-            return inspect_satellite_image(p)
-        except InputError as err:
-            return str(err)
-    out, dropped = [], {}
-    for p, r in zip(paths, executor.map(safe, paths, desc="satellite images", unit="img")):
-        if isinstance(r, str):
-            dropped[p.name] = r.split(": ", 1)[-1] if r.startswith(str(p)) else r
-        else:
-            out.append(r)
-    return out, dropped
 
 
 def build_inventory(infos: list[SatelliteImageInfo], dropped: dict[str, str]) -> Inventory:
