@@ -138,3 +138,37 @@ def test_occlusion_behind_a_tower():
     # west of the tower, within 20 m * 0.5 = 10 m: hidden; east of it and on top: seen
     assert hid[28:32, 17:24].all() and not hid[28:32, :13].any()
     assert not hid[28:32, 36:].any() and not hid[25:35, 25:35].any()
+
+
+def test_photo_consistency_keeps_the_height_the_images_agree_on():
+    from scipy.ndimage import gaussian_filter
+
+    from crossview.geometry.geodesy import lonlat_to_utm, utm_to_lonlat
+    from crossview.satellite.consistency import reject_inconsistent
+    from crossview.satellite.grid import Grid
+
+    rpcs = [make_rpc(size=256, tilt=t) for t in ((0.05, -0.12), (-0.18, 0.06), (0.12, 0.15))]
+    r0 = rpcs[0]
+    epsg = 32617
+    e0, n0 = lonlat_to_utm(r0.lon_off, r0.lat_off, epsg)
+    tex = gaussian_filter(np.random.default_rng(0).normal(0, 1, (400, 400)), 1.0) * 300 + 1000
+
+    def render(rpc):        # a flat textured ground at 200 m, seen through the RPC
+        rows, cols = np.mgrid[0:256, 0:256]
+        lon, lat = rpc.localize(cols.ravel().astype(float), rows.ravel().astype(float), 200.0)
+        e, n = lonlat_to_utm(lon, lat, epsg)
+        i = np.clip(((n0 + 100 - n) / 0.5).astype(int), 0, 399)
+        j = np.clip(((e - (e0 - 100)) / 0.5).astype(int), 0, 399)
+        return tex[i, j].reshape(256, 256).astype(np.float32)
+
+    images = [render(r) for r in rpcs]
+    grid = Grid.covering(e0 - 40, n0 - 40, e0 + 40, n0 + 40, 0.5, epsg)
+    stack = np.full((3, *grid.shape), 200.0, np.float32)
+    stack[1, 20:60, 20:60] = 212.0                      # one pair wrong over a block
+    stack[:, 100:106, 100:106] = 208.0                   # every pair wrong on a small patch (a fattened edge)
+    out, info = reject_inconsistent(stack, grid, images, rpcs, (190.0, 220.0), edge_radius=6)
+    assert info["affine_camera_residual_px"] < 0.2        # this test RPC is strongly non-linear
+    assert np.isnan(out[1, 25:55, 25:55]).mean() > 0.9          # the wrong pair is taken out there
+    assert np.nanmedian(np.abs(out[[0, 2], 25:55, 25:55] - 200.0)) < 1e-3
+    fixed = out[:, 101:105, 101:105]
+    assert np.nanmedian(np.abs(fixed - 200.0)) < 0.5             # the neighbourhood's surface wins

@@ -60,6 +60,8 @@ class FusionConfig(_Section):
     min_support: int = Field(2, ge=1, description="pair DSMs that must agree for a cell")
     photo_consistency: bool = Field(True, description="multi-view NCC picks among disagreeing pair heights")
     min_ncc: float = Field(0.2, ge=-1, le=1, description="a cell's best height scoring below this is dropped")
+    edge_radius_cells: int = Field(6, ge=0, le=50, description="cells this close to a height step test the "
+                                   "neighbourhood's low and high surfaces too")
 
 
 class SatelliteConfig(_Section):
@@ -97,6 +99,9 @@ class DenseGroundConfig(_Section):
     max_image_size: int = Field(960, ge=64)
     consistency_views: int = Field(2, ge=1, description="views that must agree for a depth to be kept")
     consistency_rel_depth: float = Field(0.01, gt=0, lt=1)
+    downscale: int = Field(2, ge=1, le=8, description="depth maps on images reduced by this factor")
+    keyframe_step: int = Field(2, ge=1, description="a depth map for every n-th keyframe")
+    planes: int = Field(48, ge=8, le=512, description="plane-sweep depth hypotheses")
 
 
 class GroundConfig(_Section):
@@ -111,6 +116,10 @@ class GroundConfig(_Section):
     keyframe_min_ratio: float = Field(0.9, gt=0, le=1, description="new keyframe when tracked/ref below this")
     keyframe_min_gap: int = Field(3, ge=1, description="frames between keyframes at least (unless tracking fails)")
     keyframe_max_gap: int = Field(10, ge=2, description="new keyframe at the latest after this many frames")
+    sharp_turn_deg: float = Field(6.0, gt=0, description="frame-to-frame rotation above which tracking is "
+                                  "bridged by dead reckoning and a new segment starts")
+    bridge_max_frames: int = Field(60, ge=0, description="after a loss, frames dead-reckoned (frame-to-frame "
+                                   "rotation, constant speed) until a new segment links on")
     ransac_px: float = Field(2.0, gt=0)
     bundle: BundleConfig = BundleConfig()
     dense: DenseGroundConfig = DenseGroundConfig()
@@ -170,6 +179,8 @@ class MeshConfig(_Section):
     height_margin_m: float | None = Field(None, gt=0, description="no height-field prior within this of the DSM; "
                                           "default: 3 x satellite sigma, at least a grid cell")
     height_radius_cells: int = Field(1, ge=0, le=10, description="min/max window of the height-field prior")
+    wall_points: bool = Field(True, description="add points on the walls implied by satellite height jumps "
+                              "over the height margin")
     quality_lambda: float = Field(1.0, ge=0, description="surface-quality term weight")
     min_component_faces: int = Field(100, ge=0)
     max_edge_factor: float = Field(8.0, gt=1, description="drop faces with an edge over factor x median")

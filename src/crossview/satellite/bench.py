@@ -1,8 +1,11 @@
 """Bench-only measurements of the satellite stage (`crossview bench satellite`).
 
 The matcher against OpenCV's StereoSGBM in MODE_HH (8 paths), on the same rectified
-tiles of the best pair in the same run: million disparity evaluations per second and
-the share of pixels more than 1 px from the truth disparity. Truth disparities come
+tiles of the best pair in the same run: million disparity evaluations per second
+(`matcher_mdes`: the evaluations actually computed; `*_effective_mdes`: the tile's
+full search volume, valid pixels x disparity range, over the same time — the
+hierarchy's saving shows there) and the share of pixels more than 1 px from the
+truth disparity. Truth disparities come
 from the truth mesh: each left rectified pixel's ray of the true (bias-free) camera
 hits the surface, the hit is projected into the true right camera and through the
 right rectification; hits the right camera does not see are left out.
@@ -96,7 +99,7 @@ def matcher_comparison(ws: Workspace, max_tiles: int = 2) -> dict:
     mesh = read_mesh(ws.truth("mesh.ply"))
     caster = RayCaster(mesh.vertices, mesh.faces)
     cam_l, cam_r = _true_camera(views[best["left"]]), _true_camera(views[best["right"]])
-    stats = {k: {"evals": 0, "secs": 0.0, "bad": [], "density": []} for k in ("sgm", "sgbm")}
+    stats = {k: {"evals": 0, "full": 0, "secs": 0.0, "bad": [], "density": []} for k in ("sgm", "sgbm")}
     for t in tiles(grid, cfg.sgm.tile_size_px, cfg.sgm.tile_overlap_px)[:max_tiles]:
         task = PairTileTask(0, image(best["left"]), image(best["right"]), rpc(best["left"]), rpc(best["right"]),
                             grid, t, tuple(rep["extra"]["height_range_m"]), cfg.sgm)
@@ -106,6 +109,7 @@ def matcher_comparison(ws: Workspace, max_tiles: int = 2) -> dict:
             m = matcher(name)(rt.left, rt.right, rt.rect.d_min, rt.rect.d_max, cfg.sgm, rt.left_mask, rt.right_mask)
             s = stats[name]
             s["evals"] += m.evaluations
+            s["full"] += int(rt.left_mask.sum()) * int(np.ceil(rt.rect.d_max - rt.rect.d_min))
             s["secs"] += m.seconds
             bad, dens = _bad(m.disparity, truth)
             s["bad"].append(bad)
@@ -115,6 +119,8 @@ def matcher_comparison(ws: Workspace, max_tiles: int = 2) -> dict:
         s = stats[name]
         out[f"satellite.{'matcher_mdes' if name == 'sgm' else 'sgbm_hh_mdes'}"] = s["evals"] / max(s["secs"], 1e-9) / 1e6
         out[f"satellite.{'bad_pixel_rate' if name == 'sgm' else 'sgbm_bad_pixel_rate'}"] = float(np.mean(s["bad"]))
+        # the full search volume over the time: what a single-level matcher would have had to do
+        out[f"satellite.{key}_effective_mdes"] = s["full"] / max(s["secs"], 1e-9) / 1e6
         out[f"satellite.{key}_density"] = float(np.mean(s["density"]))
         out[f"satellite.{key}_seconds"] = s["secs"]
     return out

@@ -8,7 +8,10 @@ cross-correlation between the views, whatever their gains), at a wrong one each
 view shows something else. Candidates are first clustered (heights within
 `height_sigma`), each cluster scored by the mean of the better half of its view
 pairs' NCCs (the other half may be occluded), and the pairs outside the winning
-cluster are removed at that cell before fusion.
+cluster are removed at that cell before fusion. Near a height step (the median
+DSM's range over a small window exceeds 2 height_sigma) every pair may carry the
+same fattened edge, so the window's lowest and highest heights are scored as well
+and replace the pairs' heights when clearly more consistent.
 
 Over a fusion tile a satellite view is an affine camera to a few hundredths of a
 pixel (the same approximation the rectification uses), fitted through the
@@ -99,7 +102,7 @@ def _score(images, P, e0, n0, gsd, h, r):
 
 
 @njit(cache=True, parallel=True)
-def _reject(stack, images, P, x0, y0, gsd, hsig, r, min_score):
+def _reject(stack, low, high, images, P, x0, y0, gsd, hsig, r, min_score, margin):
     K, H, W = stack.shape
     out = stack.copy()
     decided = np.zeros((H, W), np.int8)
@@ -114,8 +117,9 @@ def _reject(stack, images, P, x0, y0, gsd, hsig, r, min_score):
             if n == 0:
                 continue
             srt = np.sort(hv[:n])
-            if n >= 2 and srt[n - 1] - srt[0] <= 2 * hsig:
-                continue                                   # the pairs agree: nothing to decide
+            edge = high[i, j] - low[i, j] > 2 * hsig
+            if n >= 2 and srt[n - 1] - srt[0] <= 2 * hsig and not edge:
+                continue                                   # the pairs agree, far from any step
             e0 = x0 + (j + 0.5) * gsd
             n0 = y0 - (i + 0.5) * gsd
             best = -2.0
@@ -132,16 +136,31 @@ def _reject(stack, images, P, x0, y0, gsd, hsig, r, min_score):
                         best_hi = srt[m - 1]
                     start = m
             decided[i, j] = 1
+            # next to a height step every pair may have fattened the upper side onto the
+            # lower one: the neighbourhood's low and high surfaces are hypotheses too
+            alt = np.nan
+            if edge:
+                for h in (low[i, j], high[i, j]):
+                    if h < best_lo - hsig or h > best_hi + hsig:
+                        sc = _score(images, P, e0, n0, gsd, h, r)
+                        if sc > best + margin:
+                            best = sc
+                            alt = h
             for k in range(K):
                 z = stack[k, i, j]
-                if np.isfinite(z) and (z < best_lo - 1e-6 or z > best_hi + 1e-6 or best < min_score):
+                if not np.isfinite(z):
+                    continue
+                if np.isfinite(alt):
+                    out[k, i, j] = alt
+                elif z < best_lo - 1e-6 or z > best_hi + 1e-6 or best < min_score:
                     out[k, i, j] = np.nan
     return out, decided
 
 
 def reject_inconsistent(stack: np.ndarray, grid: Grid, images: list[np.ndarray], rpcs: list[RPCModel],
                         height_range: tuple[float, float], *, height_sigma_m: float = 1.0, patch: int = 2,
-                        min_score: float = 0.2, block: int = 512) -> tuple[np.ndarray, dict]:
+                        min_score: float = 0.2, block: int = 512, edge_radius: int = 3,
+                        alt_margin: float = 0.05) -> tuple[np.ndarray, dict]:
     """The stack with, at every cell where the pairs disagree, only the most
     photo-consistent cluster of heights left (and nothing where even that scores
     below min_score)."""
@@ -150,6 +169,16 @@ def reject_inconsistent(stack: np.ndarray, grid: Grid, images: list[np.ndarray],
     pack = np.full((len(images), Hmax, Wmax), np.nan, np.float32)
     for v, im in enumerate(images):
         pack[v, :im.shape[0], :im.shape[1]] = im
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    from crossview.satellite.fusion import median_fusion
+
+    med = median_fusion(stack, 1)
+    size = 2 * edge_radius + 1
+    low = minimum_filter(np.where(np.isfinite(med), med, np.inf), size).astype(np.float32)
+    high = maximum_filter(np.where(np.isfinite(med), med, -np.inf), size).astype(np.float32)
+    low[~np.isfinite(low)] = np.nan
+    high[~np.isfinite(high)] = np.nan
     out = np.empty_like(stack)
     decided = 0
     worst = 0.0
@@ -161,8 +190,9 @@ def reject_inconsistent(stack: np.ndarray, grid: Grid, images: list[np.ndarray],
             worst = max(worst, max(c[1] for c in cams))
             P = np.stack([c[0] for c in cams])
             x0, y0 = t * (c0, r0)
-            sub, dec = _reject(np.ascontiguousarray(stack[:, r0:r1, c0:c1], np.float32), pack, P, x0, y0,
-                               float(t.a), height_sigma_m, patch, min_score)
+            sub = np.ascontiguousarray(stack[:, r0:r1, c0:c1], np.float32)
+            sub, dec = _reject(sub, low[r0:r1, c0:c1], high[r0:r1, c0:c1], pack, P, x0, y0,
+                               float(t.a), height_sigma_m, patch, min_score, alt_margin)
             out[:, r0:r1, c0:c1] = sub
             decided += int(dec.sum())
     return out, {"cells_decided": decided, "affine_camera_residual_px": worst}

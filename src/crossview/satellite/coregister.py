@@ -41,7 +41,7 @@ def _cost(ref: np.ndarray, mov: np.ndarray, dy: int, dx: int, min_overlap: int) 
     return float(np.mean(np.minimum(np.abs(diff - med), CLIP_M))), med, int(diff.size)
 
 
-def estimate_shift(ref: np.ndarray, mov: np.ndarray, radius_cells: int, *, subsample: int = 2,
+def estimate_shift(ref: np.ndarray, mov: np.ndarray, radius_cells: int, *, subsample: int = 4,
                    min_overlap: int = 500) -> Shift:
     """The shift that moves `mov` onto `ref`: ref(r, c) ~ mov(r - dy, c - dx) + dz."""
     rs, ms = ref[::subsample, ::subsample], mov[::subsample, ::subsample]

@@ -14,9 +14,9 @@ height at every q of a (2r+1)^2 window, weighted
 
 the height is the weighted median of the candidates (robust to the pairs that are
 wrong at p: occlusions, shadows, fattened edges), polished by the weighted mean of
-the candidates within 2 height_sigma of it. A cell is kept when some pair has a
-height there and candidates from at least `min_support` different pairs agree
-within height_sigma. Cells no pair measured stay nodata: filling them from
+the candidates within 2 height_sigma of it. A cell is kept when at least
+`min_support` different pairs measured it within height_sigma of that height (the
+median's rule: neighbours vote for the height, not for the cell's existence). Cells no pair measured stay nodata: filling them from
 similar-looking neighbours was measured to add more error (occlusions and shadows
 next to buildings) than cells.
 """
@@ -49,6 +49,7 @@ def _adaptive(stack, guide, r, inv2c, inv2s, hsig, min_support):
         hv = np.empty(nmax)
         wv = np.empty(nmax)
         kv = np.empty(nmax, np.int64)
+        cv = np.empty(nmax, np.bool_)
         for j in range(W):
             n = 0
             for di in range(-r, r + 1):
@@ -72,6 +73,7 @@ def _adaptive(stack, guide, r, inv2c, inv2s, hsig, min_support):
                             hv[n] = h
                             wv[n] = w
                             kv[n] = k
+                            cv[n] = di == 0 and dj == 0
                             n += 1
             own = False
             for k in range(K):
@@ -96,7 +98,7 @@ def _adaptive(stack, guide, r, inv2c, inv2s, hsig, min_support):
                 if abs(dh) < 2.0 * hsig:
                     sw += wv[m]
                     sh += wv[m] * hv[m]
-                if abs(dh) < hsig:
+                if abs(dh) < hsig and cv[m]:
                     seen[kv[m]] = True
             s = 0
             for k in range(K):

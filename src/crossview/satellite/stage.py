@@ -100,7 +100,8 @@ def run(ctx) -> None:
             f = cfg.fusion
             if f.photo_consistency:
                 stack, info = reject_inconsistent(stack, grid, [images[i] for i in used], [rpcs[i] for i in used],
-                                                  hr, height_sigma_m=f.height_sigma_m, min_score=f.min_ncc)
+                                                  hr, height_sigma_m=f.height_sigma_m, min_score=f.min_ncc,
+                                                  edge_radius=f.edge_radius_cells)
                 rep.counts.update(info)
             guide = products.fusion_guide(inv.views, rpcs, grid, median_fusion(stack, 1), images)
             dsm, support = adaptive_fusion(stack, guide, window_px=f.window_px, color_sigma=f.color_sigma,
