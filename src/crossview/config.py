@@ -34,7 +34,7 @@ class PairRankingConfig(_Section):
 
 
 class SgmConfig(_Section):
-    census_window: int = Field(5, ge=3, le=15, description="odd window side of the census cost")
+    census_window: int = Field(7, ge=3, le=15, description="odd window side of the census cost")
     paths: Literal[8, 16] = 8
     p1: float = Field(10.0, gt=0, description="penalty for |d - d'| = 1")
     p2: float = Field(120.0, gt=0, description="penalty for larger disparity jumps")
@@ -44,7 +44,7 @@ class SgmConfig(_Section):
     tile_size_px: int = Field(1024, ge=128, le=8192)
     tile_overlap_px: int = Field(64, ge=0, le=1024)
     disparity_margin_px: float = Field(8.0, ge=0)
-    census_smooth_px: float = Field(0.8, ge=0, le=5, description="Gaussian sigma applied before the census transform")
+    census_smooth_px: float = Field(0.0, ge=0, le=5, description="Gaussian sigma applied before the census transform")
     p2_gamma: float = Field(6.0, ge=0, description="P2 shrinks across edges: P2 * g / (g + |dI|) on 0..255; 0 = fixed P2")
     subpixel_method: Literal["parabola", "equiangular"] = "equiangular"
     level_margin_px: float = Field(3.0, ge=0, description="+- search margin around the upsampled coarser disparity")
@@ -181,6 +181,7 @@ class MeshConfig(_Section):
     height_radius_cells: int = Field(1, ge=0, le=10, description="min/max window of the height-field prior")
     wall_points: bool = Field(True, description="add points on the walls implied by satellite height jumps "
                               "over the height margin")
+    wall_spacing_m: float | None = Field(None, gt=0, description="vertical spacing of the wall points; default: two grid cells")
     quality_lambda: float = Field(1.0, ge=0, description="surface-quality term weight")
     min_component_faces: int = Field(100, ge=0)
     max_edge_factor: float = Field(8.0, gt=1, description="drop faces with an edge over factor x median")
@@ -193,7 +194,7 @@ class MeshConfig(_Section):
 
 
 class TextureConfig(_Section):
-    ortho_weight: float = Field(4.0, gt=0, description="data-term balance of the orthophoto")
+    ortho_weight: float = Field(1.0, gt=0, description="data-term balance of the orthophoto (quality at its native grid)")
     ortho_upsample: int = Field(4, ge=1, le=32)
     up_facing_deg: float = Field(30.0, ge=0, le=90, description="faces this close to up default to the ortho")
     potts_weight: float = Field(10.0, ge=0)
@@ -207,7 +208,7 @@ class TextureConfig(_Section):
     max_candidates: int = Field(8, ge=1, le=64, description="best views per face kept for the MRF")
     outlier_sigma: float = Field(30.0, gt=0, description="photo-consistency: colour scale (8-bit) of the mean-shift")
     adjustment_smoothness: float = Field(0.1, gt=0, description="global adjustment: weight of the in-patch smoothness")
-    poisson_strip_px: int = Field(16, ge=1, le=256, description="width of the border strip of the local Poisson editing")
+    poisson_strip_px: int = Field(8, ge=2, le=256, description="width of the border strip of the local Poisson editing")
     max_face_edge_m: float | None = Field(4.0, gt=0, description="longer faces are split before texturing (None: never)")
 
 
