@@ -29,7 +29,7 @@ STAGE_VERBS = {
 # Verbs whose packages land with later issues; the CLI names them now so the
 # contract is visible, and says "not built" until they exist.
 EXTRA_MODULES = {"synth": ("crossview.synthetic.generate", 3), "bench": ("crossview.bench", 3),
-                 "view": ("crossview.viewer", 9)}
+                 "view": ("crossview.viewer_server", 9)}
 
 
 def _module_or_none(name: str):
@@ -95,7 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("view", help="serve a workspace's model viewer on 127.0.0.1")
     _add_ws(p)
-    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--port", type=int, default=8765, help="port on 127.0.0.1 (default 8765; 0 = any free port)")
+    p.add_argument("--open", action="store_true", help="also open the page in a web browser (default: do not)")
     return ap
 
 

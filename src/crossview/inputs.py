@@ -19,6 +19,7 @@ from crossview.geometry.rpc import RPCModel
 from crossview.io.gps import GpsTrack, read_gps_csv
 from crossview.io.imagery_meta import Acquisition, read_acquisition
 from crossview.io.rpc_files import read_rpc
+from crossview.io.tiff_layout import tiff_truncation
 from crossview.io.video import VideoInfo, probe_video, read_frame
 from crossview.workspace import Workspace
 
@@ -88,6 +89,9 @@ def inspect_satellite_image(path: Path) -> SatelliteImageInfo:
     path = Path(path)
     if path.stat().st_size == 0:
         raise InputError("empty file (0 bytes)", path)
+    cut = tiff_truncation(path)
+    if cut is not None:
+        raise InputError(f"truncated or corrupt TIFF: {cut}", path)
     try:
         with rasterio.open(path) as src:
             width, height, bands, dtype = src.width, src.height, src.count, src.dtypes[0]
