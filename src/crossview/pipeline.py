@@ -165,7 +165,7 @@ def run_stage(spec: StageSpec, ws: Workspace, cfg: Config, executor: Executor) -
     if spec.depends:
         for p in spec.inputs(ws):
             if not p.exists():
-                upstream = next((d for d in spec.depends if ws.stage_dir(d) in p.parents), spec.depends[0])
+                upstream = next((s for s in STAGES if ws.stage_dir(s) in p.parents), spec.depends[0])
                 raise InputError(f"missing input; run `crossview {upstream} {ws.root}` first", p)
     stage_ws = ws if spec.reads_truth else ws.without_truth()
     folder = ws.stage_dir(spec.name)

@@ -218,6 +218,70 @@ def evaluate_mesh(ws: Workspace, cfg: Config) -> dict:
     return out
 
 
+TEXTURE_EVAL_VIEWS = 40   # held-out frames rendered at most (evenly spread)
+
+
+def evaluate_texture(ws: Workspace, model_dir: Path | None = None) -> dict:
+    """The textured model rendered (Embree) into the held-out truth cameras, against the
+    frames: PSNR over the pixels that hit the model. Held out = truth frames without a
+    camera in registration/cameras (the texture bench leaves out every tenth); without
+    any, every tenth frame is used and `heldout` is false. Rays follow the truth lens
+    model, so the frames are compared as recorded, which equals undistorting both."""
+    from crossview.geometry.geodesy import LocalFrame
+    from crossview.geometry.pinhole import Intrinsics, PinholeCamera
+    from crossview.geometry.transforms import SE3
+    from crossview.io.colmap import read_colmap_model
+    from crossview.io.trajectory import read_tum
+    from crossview.texture.export import read_obj
+    from crossview.texture.render import ModelRenderer, psnr
+    from crossview.texture.sources import frame_index, iter_frames
+
+    model_dir = Path(model_dir) if model_dir is not None else ws.stage_dir("texture")
+    need = [model_dir / "model.obj", model_dir / "offset.json", ws.truth("trajectory.tum"),
+            ws.truth("intrinsics.json"), ws.truth("frame.json")]
+    if not all(p.exists() for p in need):
+        return {}
+    out: dict = {}
+    rep = model_dir / "report.json"
+    if rep.exists():
+        counts = json.loads(rep.read_text()).get("counts", {})
+        if "textured_ratio_of_seen" in counts:
+            out["textured_face_ratio"] = counts["textured_ratio_of_seen"]
+        for k in ("seam_diff_before", "seam_diff_after", "up_facing_from_ortho"):
+            if k in counts:
+                out[k] = counts[k]
+    _, poses = read_tum(ws.truth("trajectory.tum"))
+    K = Intrinsics.from_dict(json.loads(ws.truth("intrinsics.json").read_text()))
+    truth_frame = LocalFrame.load(ws.truth("frame.json"))
+    model_frame = LocalFrame.load(model_dir / "offset.json")
+    used: set[int] = set()
+    if ws.registration("cameras").exists():
+        used = {frame_index(im.name) for im in read_colmap_model(ws.registration("cameras")).images}
+    held = [i for i in range(len(poses)) if i not in used]
+    out["heldout"] = bool(held)
+    if not held:
+        held = list(range(0, len(poses), 10))
+    pick = sorted(set(np.linspace(0, len(held) - 1, min(TEXTURE_EVAL_VIEWS, len(held))).round().astype(int)))
+    frames = [held[k] for k in pick]
+    renderer = ModelRenderer(read_obj(model_dir / "model.obj"))
+    sq, n, hits, total = 0.0, 0, 0, 0
+    for fi, rgb in iter_frames(ws, frames):
+        wfc = poses[fi]
+        c = model_frame.utm_to_local(truth_frame.local_to_utm(wfc.t[None]))[0]
+        cam = PinholeCamera(K, SE3(wfc.R.T, -wfc.R.T @ c))
+        img, hit, _ = renderer.render(cam)
+        ref = rgb.reshape(-1, 3).astype(np.float32)
+        d = img[hit] - ref[hit]
+        sq += float((d.astype(np.float64) ** 2).sum()) / 3.0
+        n += int(hit.sum())
+        hits += int(hit.sum())
+        total += hit.size
+    out["psnr_db"] = psnr(sq, n)
+    out["eval_views"] = len(frames)
+    out["eval_hit_fraction"] = hits / max(total, 1)
+    return out
+
+
 def _timings(ws: Workspace) -> tuple[dict, dict]:
     t, m = {}, {}
     for stage in ("satellite", "ground", "register", "mesh", "texture"):
@@ -235,7 +299,8 @@ def evaluate_workspace(ws: Workspace, cfg: Config, only: tuple[str, ...] | None 
     truth = _truth_dsm(ws)
     metrics: dict = {}
     parts = (("satellite", lambda: evaluate_satellite(ws, truth)), ("ground", lambda: evaluate_ground(ws)),
-             ("register", lambda: evaluate_registration(ws)), ("mesh", lambda: evaluate_mesh(ws, cfg)))
+             ("register", lambda: evaluate_registration(ws)), ("mesh", lambda: evaluate_mesh(ws, cfg)),
+             ("texture", lambda: evaluate_texture(ws)))
     for stage, fn in parts:
         if want(stage):
             vals = fn()

@@ -231,13 +231,19 @@ def fused_for_meshing(ws: Workspace, world, drive, K: Intrinsics, rng: np.random
     _cameras_model(ws.registration("cameras"), K, drive, sample.keyframes, utm)
 
 
+TEXTURE_HOLDOUT_EVERY = 10   # the texture bench holds out frames with index % 10 == 0
+
+
 def mesh_for_texturing(ws: Workspace, world, drive, K: Intrinsics) -> None:
+    """The truth mesh and the truth cameras of every frame but the held-out ones
+    (index % TEXTURE_HOLDOUT_EVERY == 0), which the texture bench renders into."""
     from crossview.io.mesh import Mesh, write_mesh
 
     write_mesh(ws.mesh("mesh.ply"), Mesh(world.city.vertices, world.city.faces))
     world.frame.save(ws.mesh("offset.json"))
     utm = [_utm_pose(p, world.frame) for p in drive.poses]
-    _cameras_model(ws.registration("cameras"), K, drive, np.arange(len(drive.poses)), utm)
+    kept = np.flatnonzero(np.arange(len(drive.poses)) % TEXTURE_HOLDOUT_EVERY != 0)
+    _cameras_model(ws.registration("cameras"), K, drive, kept, utm)
 
 
 def prepare_for(stage: str, ws: Workspace, scene: str, seed: int, executor: Executor) -> None:

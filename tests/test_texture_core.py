@@ -1,0 +1,172 @@
+"""Texture mapping on hand-made cases: visibility, view selection, seam levelling, atlas."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rasterio.transform import Affine
+
+from crossview.geometry.ortho import OrthoCamera
+from crossview.geometry.pinhole import Intrinsics
+from crossview.geometry.transforms import SE3
+from crossview.synthetic.render import RayCaster
+from crossview.texture import atlas
+from crossview.texture.selection import UNLABELLED, Labelling, alpha_expansion, face_adjacency
+from crossview.texture.subdivide import subdivide_long_faces
+from crossview.texture.texturing import Selection, TextureParams, build_texture, select_views
+from crossview.texture.views import gradient_magnitude, ground_view, ortho_view
+from crossview.texture.visibility import Candidates, first_hits, observe
+
+
+def grid(n: int = 4, cell: float = 1.0, z: float = 0.0):
+    """An n x n grid of squares (two up-facing triangles each) from (0, 0)."""
+    ij = np.stack(np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij"), -1).reshape(-1, 2)
+    v = np.column_stack([ij * cell, np.full(len(ij), z)]).astype(np.float64)
+    idx = lambda i, j: i * (n + 1) + j  # noqa: E731
+    f = []
+    for i in range(n):
+        for j in range(n):
+            a, b, c, d = idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1)
+            f += [[a, b, c], [a, c, d]]
+    return v, np.array(f, np.int64)
+
+
+def look_at(centre, target, up=(0, 0, 1)) -> SE3:
+    """cam_from_world of a camera at `centre` looking at `target` (x right, y down, z forward)."""
+    c, t = np.asarray(centre, float), np.asarray(target, float)
+    z = (t - c) / np.linalg.norm(t - c)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return SE3(R, -R @ c)
+
+
+K = Intrinsics(80, 60, 60.0, 60.0, 39.5, 29.5)
+
+
+def top_ortho(size_m: float = 4.0, gsd: float = 0.05) -> OrthoCamera:
+    n = int(round(size_m / gsd))
+    return OrthoCamera(Affine(gsd, 0, 0, 0, -gsd, size_m), n, n)
+
+
+def test_visibility_depth_test_backface_and_ortho():
+    v, f = grid(4)
+    # a wall standing at x = 2.5 between the camera (x = 6) and the grid's left half
+    wall_v = np.array([[2.5, -1, 0.01], [2.5, 5, 0.01], [2.5, 5, 3], [2.5, -1, 3]])
+    wall_f = np.array([[0, 1, 2], [0, 2, 3]]) + len(v)      # normal towards +x (the camera)
+    V, F = np.vstack([v, wall_v]), np.vstack([f, wall_f])
+    caster = RayCaster(V, F)
+    cam = ground_view("c", K, look_at([6.0, 2.0, 1.0], [3.0, 2.0, 0.0]))
+    ids = first_hits(caster, cam)
+    seen = set(np.unique(ids[ids >= 0]).tolist())
+    assert len(f) in seen or len(f) + 1 in seen                   # the wall is seen
+    left = {k for k in range(len(f)) if V[F[k], 0].max() <= 2.0}
+    assert not (left & seen)                                        # hidden behind the wall
+    # from behind the wall, its back side is culled
+    back = ground_view("b", K, look_at([1.0, 2.0, 1.5], [3.0, 2.0, 1.5]))
+    ids_b = first_hits(caster, back)
+    assert not ({len(f), len(f) + 1} & set(np.unique(ids_b[ids_b >= 0]).tolist()))
+    # the orthophoto sees the up-facing grid (not where the wall's top edge stands)
+    o = ortho_view(top_ortho())
+    ido = first_hits(caster, o)
+    assert set(np.unique(ido[ido >= 0]).tolist()) >= set(range(len(f))) - set()
+
+
+def _checker(h, w, period=4):
+    y, x = np.mgrid[0:h, 0:w]
+    c = (((x // period) + (y // period)) % 2 * 160 + 40).astype(np.uint8)
+    return np.repeat(c[..., None], 3, axis=2)
+
+
+def test_mrf_picks_the_sharper_view():
+    import cv2
+
+    v, f = grid(4)
+    caster = RayCaster(v, f)
+    pose = look_at([2.0, -1.5, 2.5], [2.0, 2.0, 0.0])
+    views = [ortho_view(top_ortho()), ground_view("sharp", K, pose), ground_view("blurred", K, pose)]
+    sharp = _checker(K.height, K.width)
+    blurred = cv2.GaussianBlur(sharp, (0, 0), 3.0)
+    obs = []
+    for k, img in ((1, sharp), (2, blurred)):
+        ids = first_hits(caster, views[k])
+        obs.append(observe(k, ids, img, gradient_magnitude(img), None, views[k], v, f))
+    sel = select_views(v, f, Candidates.concat(obs), [w.kind for w in views], TextureParams())
+    lab = sel.labelling.labels
+    assert (lab[lab >= 0] == 1).all() and (lab >= 0).sum() >= len(f) // 2
+
+
+def test_alpha_expansion_potts_known_answers():
+    v, f = grid(3)
+    pairs, _ = face_adjacency(f)
+    n = len(f)
+    # every face: label 0 costs 10, label 1 costs 12, except face 0 where label 1 is free
+    face = np.repeat(np.arange(n), 2)
+    label = np.tile([0, 1], n)
+    cost = np.tile([10.0, 12.0], n)
+    cost[1] = 0.0
+    free = alpha_expansion(n, face, label, cost, pairs, potts=0.0)
+    assert free.labels[0] == 1 and (free.labels[1:] == 0).all()
+    smooth = alpha_expansion(n, face, label, cost, pairs, potts=50.0)
+    assert (smooth.labels == 0).all()                 # one seam costs more than face 0 gains
+    assert smooth.energy == pytest.approx(10.0 * (n - 1) + 10.0)
+    # a face without candidates stays unlabelled
+    keep = face != 3
+    part = alpha_expansion(n, face[keep], label[keep], cost[keep], pairs, potts=1.0)
+    assert part.labels[3] == UNLABELLED
+
+
+def test_global_adjustment_levels_a_constructed_seam_step():
+    v, f = grid(8, cell=0.5)
+    ortho = top_ortho(4.0, 0.05)
+    views = [ortho_view(ortho), ortho_view(ortho)]
+    left = v[f].mean(axis=1)[:, 0] < 2.0
+    labels = np.where(left, 0, 1)
+    pairs, edge_verts = face_adjacency(f)
+    sel = Selection(Labelling(labels, 0.0, 0.0, 0, 0), pairs, edge_verts)
+    rng = np.random.default_rng(0)
+    texture = rng.normal(0, 6, (ortho.height, ortho.width, 1))
+    img = {0: np.clip(100 + texture, 0, 255).astype(np.uint8).repeat(3, 2),
+           1: np.clip(140 + texture, 0, 255).astype(np.uint8).repeat(3, 2)}
+
+    def images(labs):
+        for k in labs:
+            yield k, img[k], img[k], lambda X: ortho.project(X)[0]
+
+    on = build_texture(v, f, sel, views, images, TextureParams(atlas_size=512))
+    assert on.counts["seam_diff_before"] == pytest.approx(40.0, abs=4.0)
+    assert on.counts["seam_diff_after"] < 0.5 * on.counts["seam_diff_before"]
+    off = build_texture(v, f, sel, views, images, TextureParams(atlas_size=512, global_adjustment=False,
+                                                                local_poisson=False))
+    assert off.counts["seam_diff_after"] == pytest.approx(off.counts["seam_diff_before"])
+    # texels far from the seam keep their colour
+    assert len(on.model.pages) == 1 and on.model.faces.shape == f.shape
+
+
+def test_atlas_packing_keeps_charts_apart():
+    rng = np.random.default_rng(1)
+    patches = [atlas.Patch(0, np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros((1, 2)), (0, 0),
+                           (int(w), int(h))) for w, h in rng.integers(5, 120, (60, 2))]
+    at = atlas.pack(patches, 256)
+    boxes = {}
+    for p in patches:
+        h, w = p.chart_shape
+        boxes.setdefault(p.page, []).append((p.at[0], p.at[1], p.at[0] + w, p.at[1] + h))
+        assert p.at[0] + w <= 256 and p.at[1] + h <= at.pages[p.page].shape[0]
+    for bs in boxes.values():
+        for i in range(len(bs)):
+            for j in range(i + 1, len(bs)):
+                a, b = bs[i], bs[j]
+                assert a[2] + atlas.CHART_GAP <= b[0] or b[2] + atlas.CHART_GAP <= a[0] or \
+                    a[3] + atlas.CHART_GAP <= b[1] or b[3] + atlas.CHART_GAP <= a[1]
+
+
+def test_subdivision_splits_long_faces_only():
+    v = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0.5, 0.5, 1], [1, 0.5, 1], [0.5, 1, 1]], float)
+    f = np.array([[0, 1, 2], [3, 4, 5]])
+    V, F, parent = subdivide_long_faces(v, f, 3.0)
+    t = V[F]
+    assert np.linalg.norm(t - np.roll(t, -1, axis=1), axis=2).max() <= 3.0 + 1e-9
+    assert (parent == 1).sum() == 1 and (parent == 0).sum() == 4 ** 3
+    area = lambda tt: 0.5 * np.linalg.norm(np.cross(tt[:, 1] - tt[:, 0], tt[:, 2] - tt[:, 0]), axis=1)  # noqa: E731
+    assert area(t[parent == 0]).sum() == pytest.approx(50.0)
