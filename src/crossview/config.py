@@ -187,7 +187,7 @@ class MeshConfig(_Section):
     max_edge_factor: float = Field(8.0, gt=1, description="drop faces with an edge over factor x median")
     wall_max_nz: float = Field(0.1, ge=0, le=1, description="long faces steeper than this |n_z| are kept (walls)")
     smoothing_iterations: int = Field(0, ge=0, le=100, description="Taubin smoothing passes after cleanup")
-    tile_size_m: float = Field(250.0, gt=10)
+    tile_size_m: float = Field(150.0, gt=10, description="xy tile core side; bounds the memory of one task")
     tile_overlap_m: float = Field(10.0, ge=0)
     poisson_baseline: bool = True
     poisson_depth: int = Field(10, ge=5, le=14)

@@ -37,6 +37,13 @@ class Tetrahedralization:
     def __len__(self) -> int:
         return self.tets.shape[0]
 
+    def top_corner(self, xy: np.ndarray) -> np.ndarray:
+        """Vertex id of the virtual box corner over the top nearest each xy (a start for
+        locating the origins of vertical rays, which lie just under the box's top)."""
+        mid = 0.5 * (self.box_min[:2] + self.box_max[:2])
+        ix, iy = (xy[:, 0] > mid[0]).astype(np.int64), (xy[:, 1] > mid[1]).astype(np.int64)
+        return self.n_data + 4 * ix + 2 * iy + 1   # box_corners' order: x, then y, then z
+
     def vertex_cell(self) -> np.ndarray:
         """One tetrahedron incident to each vertex (a start for walks near it)."""
         out = np.zeros(self.points.shape[0], np.int64)
@@ -57,7 +64,8 @@ class Tetrahedralization:
         if near_vertex is None:
             near_vertex = np.zeros(xyz.shape[0], np.int64)
         starts = self.vertex_cell()[near_vertex]
-        return locate_points(self.points, self.tets, self.neighbors, xyz, starts, 10 * len(self) + 100)
+        # A walk this long has met a numerical dead end: that point is reported outside.
+        return locate_points(self.points, self.tets, self.neighbors, xyz, starts, min(10 * len(self) + 100, 200_000))
 
 
 def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

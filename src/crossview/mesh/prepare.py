@@ -77,7 +77,8 @@ def highest_per_cell(xy: np.ndarray, z: np.ndarray, cell: float) -> np.ndarray:
     """Index of the highest point in every occupied cell of an xy grid (seed 3.4.1, step 1)."""
     if xy.shape[0] == 0:
         return np.zeros(0, np.int64)
-    ij = np.floor((xy - xy.min(axis=0)) / cell).astype(np.int64)
+    ij = np.floor(xy / cell).astype(np.int64)       # cells on multiples of `cell` (heightfield's grid)
+    ij -= ij.min(axis=0)
     key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
     order = np.lexsort((-z, key))
     first = np.ones(order.size, bool)
@@ -101,8 +102,21 @@ def grid_spacing(xy: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
 
 
 def prepare_points(xyz: np.ndarray, source: np.ndarray, vis_offsets: np.ndarray, vis_ids: np.ndarray,
-                   merge_distance: float, satellite_cell: float) -> tuple[RayPoints, dict]:
+                   merge_distance: float, satellite_cell: float,
+                   satellite_median_radius: int = 0, wall_step: float | None = 0.0,
+                   wall_spacing: float | None = None) -> tuple[RayPoints, dict]:
     """Merge near-duplicates, grid the satellite points and drop the points no ray reaches.
+
+    The highest satellite point of each cell keeps its xy; its height becomes the
+    robust mean of the heights within `satellite_median_radius` cells when that is
+    > 0 (`heightfield.median_denoise`). stats["satellite_sigma_m"] is the vertical
+    noise estimated before that, stats["satellite_sigma_denoised_m"] after.
+    With `wall_step` > 0 (None: 3 x the estimated noise, at least a grid cell),
+    points are added on the walls the satellite heights imply (`heightfield.wall_points`:
+    height jumps over `wall_step` between neighbouring cells, a point every
+    `wall_spacing` of height, None: two grid cells), except within a grid cell of a
+    ground point (a wall the cameras sampled); they have no rays (source
+    satellite, `vertical` False) and are there for the tetrahedra to have wall faces.
 
     Points without visibility: a satellite point is kept only if it is the highest
     of its grid cell (it then gets a vertical ray); the others of its cell lie
@@ -118,12 +132,40 @@ def prepare_points(xyz: np.ndarray, source: np.ndarray, vis_offsets: np.ndarray,
     offsets, ids = union_visibility(cluster, vis_offsets, vis_ids, m)
     sat = np.flatnonzero(msource == SOURCE_SATELLITE)
     top = sat[highest_per_cell(merged[sat, :2], merged[sat, 2], satellite_cell)]
+    from crossview.mesh.heightfield import median_denoise, noise_sigma
+
+    sigma_raw = noise_sigma(merged[top, :2], merged[top, 2], satellite_cell)
+    if satellite_median_radius > 0 and top.size:
+        merged[top, 2] = median_denoise(merged[top, :2], merged[top, 2], satellite_cell,
+                                        satellite_median_radius, sigma_raw)
+    sigma_after = noise_sigma(merged[top, :2], merged[top, 2], satellite_cell)
     vertical = np.zeros(m, bool)
     vertical[top] = True
     has_rays = vertical | ((msource == SOURCE_GROUND) & (np.diff(offsets) > 0))
     pts = RayPoints(merged, msource, offsets, ids, vertical).subset(np.flatnonzero(has_rays))
+    n_wall = 0
+    if wall_step is None:
+        wall_step = max(3.0 * sigma_raw, satellite_cell)
+    if wall_step > 0 and top.size:
+        from crossview.mesh.heightfield import wall_points
+
+        wall = wall_points(merged[top, :2], merged[top, 2], satellite_cell, wall_step,
+                           wall_spacing or 2.0 * satellite_cell)
+        ground = merged[msource == SOURCE_GROUND]
+        if len(wall) and len(ground):
+            from scipy.spatial import cKDTree
+
+            d, _ = cKDTree(ground).query(wall, k=1, distance_upper_bound=satellite_cell)
+            wall = wall[~np.isfinite(d)]
+        n_wall = len(wall)
+        if n_wall:
+            pts = RayPoints(np.vstack([pts.xyz, wall]),
+                            np.concatenate([pts.source, np.full(n_wall, SOURCE_SATELLITE, np.uint8)]),
+                            np.concatenate([pts.vis_offsets, np.full(n_wall, pts.vis_offsets[-1])]),
+                            pts.vis_ids, np.concatenate([pts.vertical, np.zeros(n_wall, bool)]))
     stats = {"input": int(xyz.shape[0]), "merged": int(m), "satellite_vertical": int(vertical.sum()),
              "dropped_satellite_below_top": int(sat.size - top.size),
              "dropped_ground_without_views": int(((msource == SOURCE_GROUND) & (np.diff(offsets) == 0)).sum()),
-             "kept": int(len(pts))}
+             "wall_points": int(n_wall), "kept": int(len(pts)), "satellite_sigma_m": round(sigma_raw, 4),
+             "satellite_sigma_denoised_m": round(sigma_after, 4)}
     return pts, stats

@@ -92,15 +92,16 @@ def walk_one(points, tets, neighbors, start, a, b, end_vertex, max_steps, cells_
 
 
 @numba.njit(cache=True, parallel=True)
-def accumulate_rays(points, tets, neighbors, starts, origins, ends, weights, sigma, max_steps,
+def accumulate_rays(points, tets, neighbors, starts, origins, ends, weights, sigmas, max_steps,
                     n_threads):
     """Soft free-space evidence of every ray, summed per directed face.
 
     Ray r goes from origins[r] to vertex ends[r] starting in cell starts[r] (skipped
     when negative) with weight weights[r] (alpha_vis, scaled per source). The face
-    crossed at distance d before the vertex gets weight * (1 - exp(-d^2 / (2 sigma^2)))
+    crossed at distance d before the vertex gets weight * (1 - exp(-d^2 / (2 sigma_r^2)))
     on the edge from the cell the ray leaves to the one it enters (Labatut et al.
-    2009, soft visibility), the origin's cell gets `weight` towards the source.
+    2009, soft visibility; sigma_r = sigmas[r], the depth noise of the ray's point),
+    the origin's cell gets `weight` towards the source.
     Returns (face weights (m, 4), source weights (m,), cells visited per ray,
     whether the walk ended inside the triangulation rather than leaving it).
     """
@@ -114,8 +115,8 @@ def accumulate_rays(points, tets, neighbors, starts, origins, ends, weights, sig
     for th in numba.prange(n_threads):
         cells = np.empty(max_steps, np.int64)
         ts = np.empty(max_steps)
-        inv2s2 = 1.0 / (2.0 * sigma * sigma)
         for r in range(th * chunk, min(nr, (th + 1) * chunk)):
+            inv2s2 = 1.0 / (2.0 * sigmas[r] * sigmas[r])
             s = starts[r]
             if s < 0:
                 continue
@@ -148,21 +149,30 @@ def walk_cells(points, tets, neighbors, start, a, b, end_vertex, max_steps):
 
 @numba.njit(cache=True)
 def _locate_one(points, tets, neighbors, q, start, max_steps):
-    """Visibility walk: step across the face whose barycentric coordinate of q is
-    most negative until none is; that always ends in a Delaunay triangulation."""
+    """Stochastic visibility walk: step across one of the faces whose barycentric
+    coordinate of q is negative, chosen at random, until none is. The random
+    choice (Devillers, Pion & Teillaud 2002) cannot cycle, which the greedy
+    "most negative" rule can on the flat tetrahedra of degenerate inputs."""
     lam = np.empty(4)
     c = start
+    state = np.uint64(start * 2654435761 + 1)
     for _ in range(max_steps):
         _bary(points, tets[c], q, lam)
-        worst = -1
-        worst_val = 0.0
+        n_neg = 0
         for i in range(4):
-            if lam[i] < worst_val:
-                worst_val = lam[i]
-                worst = i
-        if worst < 0:
+            if lam[i] < 0.0:
+                n_neg += 1
+        if n_neg == 0:
             return c
-        nxt = neighbors[c, worst]
+        state = state * np.uint64(6364136223846793005) + np.uint64(1442695040888963407)
+        pick = int((state >> np.uint64(33)) % np.uint64(n_neg))
+        nxt = -1
+        for i in range(4):
+            if lam[i] < 0.0:
+                if pick == 0:
+                    nxt = neighbors[c, i]
+                    break
+                pick -= 1
         if nxt < 0:
             return -1
         c = nxt

@@ -26,12 +26,45 @@ class MeshParams:
     min_component_faces: int = 100
     smoothing_iterations: int = 0
     wall_max_nz: float = 0.1
+    satellite_sigma: float = 0.0     # vertical-ray depth noise (m); 0: sigma
+    height_prior: float = 0.0        # x alpha_vis; 0: no height-field prior
+    height_margin: float = 1.0       # (m)
+    height_radius: int = 1           # cells
 
     @classmethod
-    def from_config(cls, cfg) -> "MeshParams":
+    def from_config(cls, cfg, satellite_sigma: float = 0.0, height_margin: float | None = None) -> "MeshParams":
+        """The config's parameters; the data-dependent ones (satellite noise, prior margin) as given."""
         return cls(cfg.sigma_m, cfg.alpha_vis, cfg.satellite_ray_weight, cfg.quality_lambda,
-                   cfg.max_edge_factor, cfg.min_component_faces, getattr(cfg, "smoothing_iterations", 0),
-                   cfg.wall_max_nz)
+                   cfg.max_edge_factor, cfg.min_component_faces, cfg.smoothing_iterations,
+                   cfg.wall_max_nz, satellite_sigma, cfg.height_prior,
+                   cfg.height_margin_m if height_margin is None else height_margin, cfg.height_radius_cells)
+
+
+def params_for_data(cfg, prep: dict, cell: float) -> MeshParams:
+    """MeshParams with the data-dependent defaults filled in from `prepare_points`' stats.
+
+    The satellite noise (configured, or estimated from the gridded heights) is
+    reduced by the median for the vertical rays' soft visibility: the median of
+    n = (2r+1)^2 i.i.d. heights has a spread of ~sqrt(pi / (2n)) sigma. The
+    height-field prior's margin is 3 raw sigmas (the raw heights' band the
+    median may still leave at an edge), at least one grid cell.
+    """
+    raw = cfg.satellite_sigma_m or float(prep.get("satellite_sigma_m") or 0.0) or cfg.sigma_m
+    n = (2 * cfg.satellite_median_radius + 1) ** 2
+    vertical_sigma = raw * (np.sqrt(np.pi / (2 * n)) if n > 1 else 1.0)
+    margin = cfg.height_margin_m or max(3.0 * raw, float(cell))
+    return MeshParams.from_config(cfg, satellite_sigma=max(vertical_sigma, 1e-3), height_margin=margin)
+
+
+def wall_step(cfg) -> float | None:
+    """`prepare_points`' wall_step for the config: 0 (no wall points), or the height
+    margin; None leaves `prepare_points` the same data-derived default as
+    `params_for_data` (3 x the estimated satellite noise, at least a cell)."""
+    if not cfg.wall_points:
+        return 0.0
+    if cfg.height_margin_m:
+        return cfg.height_margin_m
+    return 3.0 * cfg.satellite_sigma_m if cfg.satellite_sigma_m else None
 
 
 @dataclass
@@ -78,9 +111,9 @@ def mesh_points(points: RayPoints, centres: np.ndarray, params: MeshParams, spac
         cop = tri._delaunay.coplanar
         tri_index[cop[:, 0]] = _nearest_vertex(tri, cop)
     with _timed(timings, "visibility"):
-        w = graph_weights(tri, points, tri_index, centres, RayWeights(params.alpha_vis, params.sigma,
-                                                                       params.satellite_ray_weight,
-                                                                       params.quality_lambda), spacing)
+        rw = RayWeights(params.alpha_vis, params.sigma, params.satellite_ray_weight, params.quality_lambda,
+                        params.satellite_sigma, params.height_prior, params.height_margin, params.height_radius)
+        w = graph_weights(tri, points, tri_index, centres, rw, spacing)
     with _timed(timings, "mincut"):
         inside, flow, n_edges = min_cut(tri.neighbors, w.face, w.source, w.sink)
     with _timed(timings, "surface"):
@@ -95,6 +128,7 @@ def mesh_points(points: RayPoints, centres: np.ndarray, params: MeshParams, spac
               "rays_vertical": w.n_vertical, "rays_ended": w.rays_ended, "cells_visited": w.cells_visited,
               "graph_nodes": int(len(tri)), "graph_edges": n_edges, "inside_cells": n_inside_cut,
               "filled_cells": int(inside.sum()) - n_inside_cut,
+              "height_full_cells": w.height_full, "height_free_cells": w.height_free,
               "flow": flow, "faces": clean_counts}
     return TileMesh(v, f, used, counts, timings)
 

@@ -16,7 +16,7 @@ from crossview.io.mesh import Mesh, write_mesh
 from crossview.io.pointcloud import SOURCE_GROUND, SOURCE_SATELLITE, read_las, read_las_crs
 from crossview.mesh import poisson
 from crossview.mesh.prepare import grid_spacing, prepare_points
-from crossview.mesh.reconstruct import MeshParams, check_points
+from crossview.mesh.reconstruct import check_points, params_for_data, wall_step
 from crossview.mesh.tiles import run_tile, stitch, tile_tasks
 
 
@@ -87,7 +87,9 @@ def run(ctx) -> None:
     with rep.phase("prepare"):
         sat_xy = xyz[source == SOURCE_SATELLITE, :2]
         cell = cfg.satellite_grid_m or grid_spacing(sat_xy) if len(sat_xy) else (cfg.satellite_grid_m or 1.0)
-        points, prep = prepare_points(xyz, source, offsets, ids, cfg.merge_distance_m, cell)
+        points, prep = prepare_points(xyz, source, offsets, ids, cfg.merge_distance_m, cell,
+                                      cfg.satellite_median_radius,
+                                      wall_step(cfg), cfg.wall_spacing_m)
         try:
             check_points(points)
         except InputError as e:
@@ -95,7 +97,7 @@ def run(ctx) -> None:
         # The area term's unit: a satellite grid cell (the coarsest sampling), so it stays
         # small next to one ray however dense the ground points are.
         spacing = float(cell)
-    params = MeshParams.from_config(cfg)
+    params = params_for_data(cfg, prep, cell)
     tasks = tile_tasks(points, centres, params, spacing, cfg.tile_size_m, cfg.tile_overlap_m)
     with rep.phase("tiles"):
         try:
@@ -120,6 +122,9 @@ def run(ctx) -> None:
     rep.counts.update({
         "input_points": len(cloud), "satellite_points": n_sat, "ground_points": n_ground,
         "cameras": len(model.images), "satellite_grid_m": float(cell), "prepare": prep,
+        "satellite_sigma_vertical_m": round(params.satellite_sigma, 4),
+        "height_margin_m": round(params.height_margin, 4),
+        "height_full_cells": summed("height_full_cells"), "height_free_cells": summed("height_free_cells"),
         "points": len(points), "tiles": len(tasks),
         "cells": summed("cells"), "rays": summed("rays"), "rays_vertical": summed("rays_vertical"),
         "cells_visited": summed("cells_visited"), "graph_nodes": summed("graph_nodes"),
@@ -134,15 +139,9 @@ def run(ctx) -> None:
             rep.counts["poisson"] = "skipped: open3d not installed"
         else:
             with rep.phase("poisson"):
-                normals = None if cloud.normals is None else _merged_normals(cloud.normals, xyz, points.xyz)
-                pv, pf = poisson.screened_poisson(points.xyz, normals, cfg.poisson_depth)
+                # The input cloud itself, not our prepared points: the wall points and the
+                # denoised satellite heights are part of our method, not of the cloud.
+                normals = None if cloud.normals is None else cloud.normals.astype(np.float64)
+                pv, pf = poisson.screened_poisson(xyz, normals, cfg.poisson_depth)
                 write_mesh(ws.mesh("poisson.ply"), Mesh(pv, pf))
             rep.counts["poisson_faces"] = int(len(pf))
-
-
-def _merged_normals(normals: np.ndarray, xyz: np.ndarray, merged: np.ndarray) -> np.ndarray:
-    """The normal of the nearest input point for each prepared point."""
-    from scipy.spatial import cKDTree
-
-    _, nn = cKDTree(xyz).query(merged, k=1)
-    return normals[nn].astype(np.float64)
