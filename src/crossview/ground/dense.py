@@ -1,0 +1,186 @@
+"""Dense depth maps of the keyframes and their fusion (seed 3.2.1 "dense image matching").
+
+Forward motion puts the epipole inside the image, so rectified stereo pairs
+degenerate; a plane sweep does not: each keyframe's undistorted image is compared
+with its neighbouring keyframes warped through fronto-parallel planes (inverse
+depth sampled between the sparse points' depth percentiles), with a ZNCC cost on
+a small window, winner-take-all with a parabolic sub-plane refinement. Pixels
+with too little texture, a weak best score or a narrow triangulation angle are
+dropped. Geometric consistency: a depth survives when at least
+`consistency_views` neighbouring depth maps agree within `consistency_rel_depth`;
+its visibility is the keyframe and the agreeing neighbours (COLMAP image ids).
+Each keyframe is an executor task; consistency and fusion run in this process.
+"""
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from crossview.geometry.pinhole import Intrinsics
+from crossview.geometry.transforms import SE3
+from crossview.io.pointcloud import SOURCE_GROUND, PointCloud, Visibility
+
+N_PLANES = 96
+WIN = 7
+MIN_ZNCC = 0.7
+MIN_STD = 3.0
+MIN_ANGLE_DEG = 2.0
+
+
+def undistorter(K: Intrinsics, max_size: int, downscale: int = 1):
+    """Maps to an ideal pinhole of the same focal (scaled so the long side <= max_size)."""
+    s = min(1.0, max_size / max(K.width, K.height)) / downscale
+    Kp = K.scaled(s)
+    Kn = Intrinsics(Kp.width, Kp.height, Kp.fx, Kp.fy, Kp.cx, Kp.cy)
+    m1, m2 = cv2.initUndistortRectifyMap(K.K, K.dist, None, Kn.K, (Kn.width, Kn.height), cv2.CV_32FC1)
+    return Kn, m1, m2
+
+
+def _zncc_stats(img: np.ndarray):
+    mu = cv2.boxFilter(img, -1, (WIN, WIN))
+    var = cv2.boxFilter(img * img, -1, (WIN, WIN)) - mu * mu
+    return mu, np.sqrt(np.maximum(var, 1e-6))
+
+
+def depth_map(task: dict) -> dict:
+    """Plane sweep of one keyframe against its neighbours -> depth (H, W) (NaN: none)."""
+    t0 = time.perf_counter()
+    K: Intrinsics = task["K"]
+    ref = task["image"].astype(np.float32)
+    pose: SE3 = task["pose"]
+    zmin, zmax = task["depth_range"]
+    Kinv = np.linalg.inv(K.K)
+    mu_r, sd_r = _zncc_stats(ref)
+    n_planes = task.get("planes", N_PLANES)
+    inv = np.linspace(1 / zmin, 1 / zmax, n_planes)
+    h, w = ref.shape
+    costs = np.full((n_planes, h, w), -1.0 if task.get("best_of") else 0.0, np.float32)
+    for nb_img, nb_pose in zip(task["nb_images"], task["nb_poses"]):
+        nb = nb_img.astype(np.float32)
+        rel = nb_pose.compose(pose.inverse())                  # nb_from_ref
+        for d, q in enumerate(inv):
+            # plane z = 1/q in the reference camera: x_nb ~ K (R + t n^T q) K^-1 x_ref
+            H = K.K @ (rel.R + np.outer(rel.t, [0, 0, q])) @ Kinv
+            # NaN must not reach boxFilter (running sums): mark outside pixels with -1
+            warped = cv2.warpPerspective(nb, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+            inside = cv2.erode((warped >= 0).astype(np.uint8), np.ones((WIN, WIN), np.uint8)) > 0
+            mu_n, sd_n = _zncc_stats(warped)
+            cross = cv2.boxFilter(ref * warped, -1, (WIN, WIN)) - mu_r * mu_n
+            z = cross / (sd_r * sd_n)
+            z[~inside] = -1.0
+            costs[d] = np.maximum(costs[d], z) if task.get("best_of") else costs[d] + z
+    if not task.get("best_of"):
+        costs /= len(task["nb_images"])
+    best = np.argmax(costs, axis=0)
+    score = np.take_along_axis(costs, best[None], 0)[0]
+    # parabola through the neighbouring planes for a sub-plane inverse depth
+    b0 = np.clip(best - 1, 0, n_planes - 1)
+    b2 = np.clip(best + 1, 0, n_planes - 1)
+    c0 = np.take_along_axis(costs, b0[None], 0)[0]
+    c2 = np.take_along_axis(costs, b2[None], 0)[0]
+    den = c0 - 2 * score + c2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.where((np.abs(den) > 1e-6) & (best > 0) & (best < n_planes - 1), 0.5 * (c0 - c2) / den, 0.0)
+    step = inv[1] - inv[0]
+    q = inv[best] + np.clip(off, -0.5, 0.5) * step
+    depth = (1.0 / q).astype(np.float32)
+    ok = (score > MIN_ZNCC) & (sd_r > MIN_STD) & (best > 0) & (best < n_planes - 1)
+    depth[~ok] = np.nan
+    return {"depth": depth, "score": score, "time_s": time.perf_counter() - t0}
+
+
+def _backproject(K: Intrinsics, depth: np.ndarray, pose: SE3, stride: int = 1):
+    h, w = depth.shape
+    v, u = np.mgrid[0:h:stride, 0:w:stride]
+    z = depth[::stride, ::stride]
+    ok = np.isfinite(z)
+    x = (u[ok] - K.cx) / K.fx * z[ok]
+    y = (v[ok] - K.cy) / K.fy * z[ok]
+    Xc = np.stack([x, y, z[ok]], axis=1)
+    return pose.inverse().apply(Xc), u[ok], v[ok]
+
+
+def _lookup(K: Intrinsics, depth: np.ndarray, pose: SE3, Xw: np.ndarray):
+    Xc = pose.apply(Xw)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.round(K.fx * Xc[:, 0] / Xc[:, 2] + K.cx).astype(np.int64)
+        v = np.round(K.fy * Xc[:, 1] / Xc[:, 2] + K.cy).astype(np.int64)
+    h, w = depth.shape
+    ok = (Xc[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    d = np.full(len(Xw), np.nan)
+    d[ok] = depth[v[ok], u[ok]]
+    return d, Xc[:, 2]
+
+
+def reconstruct(smap, K: Intrinsics, images: dict[int, np.ndarray], cfg, executor, log,
+                stride: int = 2) -> tuple[PointCloud, dict]:
+    """Depth maps of every keyframe with an image, consistency-filtered and fused."""
+    kfs = [i for i, kf in enumerate(smap.keyframes) if kf.frame in images][::cfg.keyframe_step]
+    if len(kfs) < 3:
+        return PointCloud(np.zeros((0, 3))), {"dense_keyframes": 0}
+    Kn, m1, m2 = undistorter(K, cfg.max_image_size, cfg.downscale)
+    und = {i: cv2.remap(images[smap.keyframes[i].frame], m1, m2, cv2.INTER_LINEAR) for i in kfs}
+    gray = {i: cv2.cvtColor(und[i], cv2.COLOR_BGR2GRAY) for i in kfs}
+    half = max(1, cfg.neighbours // 2)
+    tasks, nbs = [], {}
+    for n, i in enumerate(kfs):
+        cand = [kfs[j] for j in range(max(0, n - half), min(len(kfs), n + half + 1)) if j != n]
+        pose = smap.keyframes[i].pose
+        pids = smap.keyframes[i].pids
+        pids = pids[pids >= 0]
+        pids = pids[smap.alive[pids]]
+        if len(pids) < 20 or not cand:
+            continue
+        z = pose.apply(smap.xyz[pids])[:, 2]
+        z = z[z > 0]
+        if len(z) < 20:
+            continue
+        zr = (max(np.percentile(z, 2) * 0.7, 1e-3), np.percentile(z, 95) * 1.5)
+        nbs[i] = cand
+        tasks.append({"K": Kn, "image": gray[i], "pose": pose, "depth_range": zr, "planes": cfg.planes,
+                      "nb_images": [gray[j] for j in cand], "nb_poses": [smap.keyframes[j].pose for j in cand]})
+    results = executor.map(depth_map, tasks, desc="dense depth", unit="keyframe")
+    depth = {i: r["depth"] for i, r in zip(nbs, results)}
+    times = [r["time_s"] for r in results]
+    xyz, rgb, vis = [], [], []
+    for i, dmap in depth.items():
+        pose = smap.keyframes[i].pose
+        Xw, u, v = _backproject(Kn, dmap, pose, stride)
+        if not len(Xw):
+            continue
+        agree = []
+        C = pose.center
+        for j in nbs[i]:
+            if j not in depth:
+                continue
+            d, z = _lookup(Kn, depth[j], smap.keyframes[j].pose, Xw)
+            a = np.abs(d - z) < cfg.consistency_rel_depth * z
+            # a narrow triangulation angle makes the depth meaningless
+            r1 = Xw - C
+            r2 = Xw - smap.keyframes[j].pose.center
+            cos = (r1 * r2).sum(1) / (np.linalg.norm(r1, axis=1) * np.linalg.norm(r2, axis=1) + 1e-12)
+            agree.append(a & (cos < np.cos(np.radians(MIN_ANGLE_DEG))))
+        if not agree:
+            continue
+        A = np.stack(agree, axis=1)
+        keep = A.sum(1) >= cfg.consistency_views
+        if not keep.any():
+            continue
+        ids = np.array([smap.keyframes[j].frame + 1 for j in nbs[i] if j in depth])
+        own = smap.keyframes[i].frame + 1
+        vis.extend([own, *ids[row].tolist()] for row in A[keep])
+        xyz.append(Xw[keep])
+        rgb.append(und[i][v[keep], u[keep], ::-1])
+    stats = {"dense_keyframes": len(depth),
+             "dense_time_per_keyframe_s": round(float(np.mean(times)), 3) if times else 0.0}
+    if not xyz:
+        return PointCloud(np.zeros((0, 3))), stats
+    xyz = np.concatenate(xyz)
+    cloud = PointCloud(xyz, np.concatenate(rgb), None, np.full(len(xyz), SOURCE_GROUND, np.uint8),
+                       Visibility.from_lists(vis))
+    log.info("ground dense: %d keyframes, %.2f s per keyframe, %d points", len(depth),
+             stats["dense_time_per_keyframe_s"], len(cloud))
+    return cloud, stats

@@ -1,0 +1,178 @@
+"""`crossview ground WS` (seed 3.2): WS/inputs/ground/ (video(s) or frames/) ->
+WS/ground/{sparse/, trajectory.tum, intrinsics.json, dense.las, frames.csv}.
+
+frames ─► checks (black / frozen / undecodable) ─► ORB tracking + keyframes + local
+and full self-calibrating BA (tracker.py) ─► final full BA per segment ─►
+non-keyframes refined on the final map (finalize.py) ─► the largest segment is the
+reconstruction; other segments go to trajectory_segNN.tum ─► dense depth maps of the
+keyframes (executor tasks) fused into dense.las with visibility.
+"""
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from crossview.errors import InputError
+from crossview.geometry.pinhole import Intrinsics
+from crossview.ground import dense, export
+from crossview.ground.finalize import chain, segment_poses, transform_segment
+from crossview.ground.frames import frame_problem, iter_frames
+from crossview.ground.tracker import Tracker
+from crossview.io.atomic import write_json, write_text
+from crossview.io.colmap import write_colmap_model
+from crossview.io.pointcloud import PointCloud, write_las
+from crossview.io.trajectory import write_tum
+
+
+def focal_guess(cfg, width: int, first_frame_path=None) -> tuple[float, str]:
+    if cfg.focal_guess_px:
+        return float(cfg.focal_guess_px), "config"
+    if first_frame_path is not None:
+        try:
+            from PIL import Image
+
+            exif = Image.open(first_frame_path).getexif()
+            f35 = exif.get_ifd(0x8769).get(41989) or exif.get(41989)
+            if f35:
+                return float(f35) / 36.0 * width, "EXIF 35 mm equivalent"
+        except Exception:  # no EXIF is the normal case
+            pass
+    # ground video is shot wide (dash / action cameras): 90 deg horizontal field of view
+    return 0.5 * width, "default: 90 deg horizontal field of view"
+
+
+def run(ctx) -> None:
+    ws, cfg, rep, log = ctx.ws, ctx.cfg.ground, ctx.report, ctx.log
+    videos, frame_files = ws.ground_videos(), ws.ground_frames()
+    if not videos and not frame_files:
+        raise InputError("no video (mp4/mov/mkv) and no frames/ folder", ws.ground_inputs)
+    status: dict[int, tuple[float, str]] = {}
+    tracker = None
+    prev_gray = None
+    size = None
+    kf_images: dict[int, np.ndarray] = {}
+    ring: dict[int, np.ndarray] = {}
+    t0 = time.perf_counter()
+    with rep.phase("tracking"):
+        for fr in iter_frames(videos, frame_files, cfg.frame_stride, cfg.max_frames, log):
+            if fr.bgr is None:
+                status[fr.index] = (fr.time, "unreadable image")
+                continue
+            if size is None:
+                size = fr.bgr.shape[:2]
+                f, why = focal_guess(cfg, size[1], frame_files[0] if frame_files and not videos else None)
+                K0 = Intrinsics(size[1], size[0], f, f, (size[1] - 1) / 2, (size[0] - 1) / 2)
+                log.info("ground: %dx%d frames, focal guess %.1f px (%s)", size[1], size[0], f, why)
+                tracker = Tracker(K0, cfg)
+            if fr.bgr.shape[:2] != size:
+                status[fr.index] = (fr.time, f"size {fr.bgr.shape[1]}x{fr.bgr.shape[0]} differs from the first frame")
+                continue
+            gray = cv2.cvtColor(fr.bgr, cv2.COLOR_BGR2GRAY)
+            problem = frame_problem(gray, prev_gray)
+            prev_gray = gray
+            if problem:
+                status[fr.index] = (fr.time, problem)
+                continue
+            s = tracker.feed(fr.index, fr.time, gray, fr.bgr)
+            status[fr.index] = (fr.time, s)
+            ring[fr.index] = fr.bgr
+            if s.startswith("keyframe"):
+                for k in _new_keyframes(tracker, kf_images):
+                    if k in ring:
+                        kf_images[k] = ring[k]
+            for k in [k for k in ring if k < fr.index - 60]:
+                del ring[k]
+            if fr.index % 200 == 0:
+                log.info("ground: frame %d, %s, %.1f frames/s", fr.index, s,
+                         (fr.index + 1) / max(1e-9, time.perf_counter() - t0))
+    if tracker is None:
+        raise InputError("no usable frame in the ground input", ws.ground_inputs)
+    with rep.phase("final_bundle"):
+        segments = tracker.finish()
+    K = tracker.K
+    track_time = time.perf_counter() - t0
+    per_seg = [segment_poses(seg, K, max_px=2 * cfg.ransac_px) for seg in segments]
+    links = chain(segments)
+    groups: dict[int, list[int]] = {}
+    for i, (g, _) in enumerate(links):
+        groups.setdefault(g, []).append(i)
+    groups = {g: m for g, m in groups.items() if sum(len(per_seg[i]) for i in m) >= 2}
+    if not groups:
+        raise InputError(f"no frame could be registered ({len(status)} frames read: "
+                         f"{_summary(status)})", ws.ground_inputs)
+    ranked = sorted(groups.values(), key=lambda m: -sum(len(per_seg[i]) for i in m))
+    main_ids = ranked[0]
+    poses, seen = [], set()
+    for i in main_ids:
+        for p in transform_segment(segments[i], links[i][1], per_seg[i]):
+            if p.frame not in seen:
+                poses.append(p)
+                seen.add(p.frame)
+    poses.sort(key=lambda p: p.frame)
+    smaps = [segments[i].smap for i in main_ids]
+    registered = {p.frame for p in poses}
+    for fi, (t, s) in status.items():
+        if fi not in registered:
+            status[fi] = (t, s if not (s.startswith("keyframe") or s == "tracked") else "in another segment")
+
+    with rep.phase("write_sparse"):
+        cams, images, pts = export.colmap_parts(smaps, K, poses)
+        write_colmap_model(ws.ground("sparse"), cams, images, pts)
+        write_tum(ws.ground("trajectory.tum"), [p.time for p in poses], [p.pose.inverse() for p in poses])
+        write_json(ws.ground("intrinsics.json"), K.to_dict())
+        for n, m in enumerate(ranked[1:], start=1):
+            ps = [p for i in m for p in transform_segment(segments[i], links[i][1], per_seg[i])]
+            write_tum(ws.ground(f"trajectory_group{n:02d}.tum"), [p.time for p in ps], [p.pose.inverse() for p in ps])
+        lines = ["frame,time_s,registered,status\n"] + [
+            f"{fi},{t:.6f},{int(fi in registered)},{s.replace(',', ';')}\n" for fi, (t, s) in sorted(status.items())]
+        write_text(ws.ground("frames.csv"), "".join(lines))
+        write_las(ws.ground("sparse.las"), export.sparse_cloud(smaps))
+
+    with rep.phase("dense"):
+        clouds, dense_stats = [], {}
+        for smap in smaps:
+            c, st = dense.reconstruct(smap, K, kf_images, cfg.dense, ctx.executor, log)
+            for k, v in st.items():
+                dense_stats[k] = dense_stats.get(k, 0) + v if "time" not in k else v
+            if len(c):
+                clouds.append(c)
+        cloud = clouds[0].concat(clouds[1:]) if clouds else PointCloud(np.zeros((0, 3)))
+        if len(cloud):
+            cloud = cloud.subset(export.near_path(cloud.xyz, np.array([p.pose.center for p in poses])))
+        if len(cloud) == 0:
+            log.warning("ground: the dense matching kept no point: dense.las holds the sparse map points")
+            cloud = export.sparse_cloud(smaps)
+        write_las(ws.ground("dense.las"), cloud)
+
+    kinds = {k: sum(p.kind == k for p in poses) for k in ("keyframe", "refined", "carried", "bridged")}
+    rep.counts.update({
+        "frames": len(status), "registered": len(registered), "keyframes": sum(len(m.keyframes) for m in smaps),
+        "map_points": sum(m.n_alive() for m in smaps), "segments": len(segments),
+        "segments_linked": len(main_ids), "dense_points": len(cloud),
+        "poses_refined": kinds["refined"], "poses_carried": kinds["carried"], "poses_bridged": kinds["bridged"],
+        "tracking_fps": round(len(status) / max(track_time, 1e-9), 2), **tracker.stats, **dense_stats})
+    rep.parameters.update({"intrinsics": K.to_dict()})
+    unreg = len(status) - len(registered)
+    if unreg:
+        log.warning("ground: %d of %d frames not registered (%s); see ground/frames.csv", unreg, len(status),
+                    _summary({k: v for k, v in status.items() if k not in registered}))
+    log.info("ground: tracker %s, %.1f frames/s", tracker.stats, len(status) / max(track_time, 1e-9))
+    log.info("ground: %d/%d frames registered, %d keyframes, %d segment(s), fx %.1f k1 %.3f", len(registered),
+             len(status), rep.counts["keyframes"], len(segments), K.fx, K.k1)
+
+
+def _new_keyframes(tracker, have: dict) -> list[int]:
+    seg = tracker.seg
+    if seg is None:
+        return []
+    return [kf.frame for kf in seg.smap.keyframes[-3:] if kf.frame not in have]
+
+
+def _summary(status: dict) -> str:
+    reasons: dict[str, int] = {}
+    for _, s in status.values():
+        key = s.split(" (")[0]
+        reasons[key] = reasons.get(key, 0) + 1
+    return ", ".join(f"{n} {r}" for r, n in sorted(reasons.items(), key=lambda x: -x[1])[:4])

@@ -1,0 +1,464 @@
+"""Frame-by-frame tracking of one video into map segments (seed 3.2.2, Figure 5).
+
+init: a reference frame is matched to each new frame until the essential matrix
+gives enough inliers and parallax; the frames in between are then resected.
+tracking: the pose is predicted with a constant-velocity model, local map points
+are projected and matched inside a window around their prediction, the pose
+comes from PnP-RANSAC seeded with the prediction and a motion-only refinement.
+A frame with too few matches falls back to brute-force matching against the last
+keyframes + PnP-RANSAC and becomes a keyframe; when that fails too the segment
+ends and a new one is initialized (never an exception).
+keyframes: when the tracked count drops below `keyframe_min_ratio` of the
+reference keyframe's, or after `keyframe_max_gap` frames; new points are
+triangulated against the previous keyframes, weak points culled, then a local BA
+runs, and every `full_every` keyframes a full one, both self-calibrating.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from crossview.geometry.pinhole import Intrinsics
+from crossview.geometry.transforms import SE3
+from crossview.ground import bundle, features, twoview
+from crossview.ground.slam_map import FrameTrack, Keyframe, SlamMap
+
+log = logging.getLogger("crossview.ground")
+MAX_TURN_DEG = 30.0         # per frame: the synthetic drive turns corners at ~16 deg per frame
+
+
+@dataclass
+class Segment:
+    smap: SlamMap
+    tracks: list[FrameTrack] = field(default_factory=list)
+    full_bas: int = 0
+    bridged: list[tuple[int, float, SE3]] = field(default_factory=list)   # dead-reckoned frames after the segment
+    anchor_kf: int = -1             # keyframe the bridged poses are relative to
+    link: dict | None = None        # how this segment hangs on the previous one (see Tracker._link)
+
+
+@dataclass
+class _Obs:
+    frame: int
+    time: float
+    kp: np.ndarray
+    desc: np.ndarray
+    rgb: np.ndarray
+
+
+def _rgb_at(bgr: np.ndarray, kp: np.ndarray) -> np.ndarray:
+    r = np.clip(np.round(kp[:, 1]).astype(int), 0, bgr.shape[0] - 1)
+    c = np.clip(np.round(kp[:, 0]).astype(int), 0, bgr.shape[1] - 1)
+    return bgr[r, c, ::-1].copy()
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+class Tracker:
+    def __init__(self, K: Intrinsics, cfg, extractor=None):
+        self.K, self.cfg, self.b = K, cfg, cfg.bundle
+        self.extract = extractor or features.OrbExtractor(cfg.n_features)
+        self.segments: list[Segment] = []
+        self.seg: Segment | None = None
+        self.ref: _Obs | None = None          # init reference
+        self.pending: list[_Obs] = []         # frames between the reference and the init frame
+        self.last: list[tuple[int, SE3]] = []  # (frame, pose) of the last two tracked frames
+        self.ref_kf_tracked = 0
+        self.since_kf = 0
+        self.kfs_since_full = 0
+        self.focal_free = False
+        self.bridge: dict | None = None
+        self.prev_obs: _Obs | None = None
+        self.prev_obs_for_track: _Obs | None = None
+        self.stats = {"fallbacks": 0, "local_ba": 0, "full_ba": 0, "lost": 0, "sharp_turns": 0}
+
+    # -- public ---------------------------------------------------------------------
+    # -- bridging a loss (a sharp turn: rotation without parallax) ------------------------
+    def _start_bridge(self) -> None:
+        """Dead reckoning from the last keyframe: the frame-to-frame rotation is still
+        measurable without a map, the car keeps its speed in its own frame."""
+        seg = self.seg
+        if seg is None or len(self.last) < 2 or len(seg.smap.keyframes) < 2:
+            self.bridge = None
+            return
+        kf = len(seg.smap.keyframes) - 1
+        P = seg.smap.keyframes[kf].pose
+        (f1, p1), (f2, p2) = self.last[-2], self.last[-1]
+        q1, q2 = p1.compose(P.inverse()), p2.compose(P.inverse())       # cam_from_anchor
+        v = (q2.center - q1.center) / max(1, f2 - f1)
+        seg.anchor_kf = kf
+        self.bridge = {"seg": seg, "R": q2.R, "C": q2.center, "v_cam": q2.R @ v, "frame": f2, "poses": {}}
+
+    def _bridge_step(self, obs: _Obs) -> None:
+        br = self.bridge
+        if br is None:
+            return
+        gap = obs.frame - br["frame"]
+        if gap > self.cfg.bridge_max_frames:
+            self.bridge = None
+            return
+        Rd = self._frame_rotation(self.prev_obs_for_track, obs)
+        br["turning"] = Rd is None or _angle_deg(Rd) > self.cfg.sharp_turn_deg
+        R = (np.eye(3) if Rd is None else Rd) @ br["R"]
+        C = br["C"] + R.T @ br["v_cam"] * (obs.frame - br["last_frame"] if "last_frame" in br else gap)
+        br.update(R=R, C=C, last_frame=obs.frame)
+        pose = SE3(R, -R @ C)
+        br["poses"][obs.frame] = pose
+        br["seg"].bridged.append((obs.frame, obs.time, pose))
+
+    def _link(self, seg: Segment, frame_a: int, frame_b: int) -> None:
+        """The new segment's frames a (first keyframe) and b (second) have bridged poses
+        in the previous segment's anchor frame: that places the new map (scale from the
+        dead-reckoned distance a -> b)."""
+        br = self.bridge
+        self.bridge = None
+        if br is None or frame_a not in br["poses"] or frame_b not in br["poses"]:
+            return
+        A, B = br["poses"][frame_a], br["poses"][frame_b]
+        seg.link = {"prev": self.segments.index(br["seg"]), "frame_a": frame_a, "frame_b": frame_b,
+                    "A": A, "B": B}
+        # the bridged frames from a on belong to the new segment
+        br["seg"].bridged = [x for x in br["seg"].bridged if x[0] < frame_a]
+
+    def feed(self, frame: int, time: float, gray: np.ndarray, bgr: np.ndarray) -> str:
+        kp, desc = self.extract(gray)
+        obs = _Obs(frame, time, kp, desc, _rgb_at(bgr, kp))
+        prev, self.prev_obs = self.prev_obs, obs
+        self.prev_obs_for_track = prev
+        if len(kp) < max(30, self.cfg.min_tracked // 2):
+            return f"too few features ({len(kp)})"
+        if self.seg is None:
+            self._bridge_step(obs)
+            if self.bridge is not None and self.bridge.get("turning"):
+                # still inside the turn: a map started now would be a rotation-only sliver
+                self.ref, self.pending = None, []
+                return "sharp turn: bridged"
+            return self._try_init(obs)
+        return self._track(obs)
+
+    def finish(self) -> list[Segment]:
+        if self.seg is not None:
+            self._close_segment()
+        return self.segments
+
+    @property
+    def thr(self) -> float:
+        # wide until self-calibration has had a few full adjustments
+        loose = (self.seg is None or self.seg.full_bas < 3)
+        return self.cfg.ransac_px * (3.0 if loose else 1.0)
+
+    # -- init ---------------------------------------------------------------------------
+    def _try_init(self, obs: _Obs) -> str:
+        if self.ref is None:
+            self.ref, self.pending = obs, []
+            return "init: reference"
+        a, b = features.ratio_match(self.ref.desc, obs.desc, ratio=0.8)
+        res = twoview.initialize(self.K, self.ref.kp[a], obs.kp[b], ransac_px=self.thr,
+                                 min_parallax_deg=self.cfg.init_min_parallax_deg) if len(a) >= 50 else None
+        if res is None:
+            self.pending.append(obs)
+            if len(self.pending) > 40:          # the reference is too old (or a rotation): move it on
+                self.ref, self.pending = self.pending[-10], self.pending[-9:]
+            return "init: waiting for parallax"
+        pose_b, X, ok = res
+        smap = SlamMap()
+        self.seg = Segment(smap)
+        self.focal_free = False           # observability is a property of each segment's geometry
+        I = SE3(np.eye(3), np.zeros(3))
+        k0 = self._new_kf(self.ref, I)
+        k1 = self._new_kf(obs, pose_b)
+        rows_a, rows_b = a[ok], b[ok]
+        # scale: median depth 10 (any fixed number: monocular)
+        s = 10.0 / np.median(X[ok][:, 2])
+        smap.keyframes[k1].pose = SE3(pose_b.R, pose_b.t * s)
+        smap.add_points(X[ok] * s, obs.desc[rows_b], obs.rgb[rows_b], k0, rows_a, k1, rows_b)
+        bundle.adjust(smap, self.K, [0, 1], refine_focal=False, refine_pp=False, refine_dist=False,
+                      outlier_px=2 * self.thr)
+        self._record(self.ref, smap.keyframes[k0].pose, k0, True)
+        pending, self.pending = self.pending, []
+        for p in pending:                       # resect the frames skipped while waiting
+            self._resect(p, smap.keyframes[k0].pose)
+        self._record(obs, smap.keyframes[k1].pose, k1, True)
+        self._link(self.seg, self.ref.frame, obs.frame)
+        self.last = [(self.ref.frame, smap.keyframes[k0].pose), (obs.frame, smap.keyframes[k1].pose)]
+        self.ref_kf_tracked = int(ok.sum())
+        self.since_kf = 0
+        self.ref = None
+        log.info("segment %d initialized at frames %d-%d with %d points", len(self.segments),
+                 smap.keyframes[k0].frame, obs.frame, int(ok.sum()))
+        return "keyframe (init)"
+
+    def _resect(self, obs: _Obs, guess: SE3) -> None:
+        res = self._match_and_pose(obs, guess, self.cfg.search_window_px * 3)
+        if res is not None:
+            pose, pids, rows = res
+            self._record(obs, pose, len(self.seg.smap.keyframes) - 1, False, pids, obs.kp[rows])
+
+    # -- tracking -----------------------------------------------------------------------
+    def _predict(self, frame: int) -> SE3:
+        (f1, p1), (f2, p2) = self.last[-2], self.last[-1]
+        vel = p2.compose(p1.inverse())
+        pred = p2
+        for _ in range(max(1, min(frame - f2, 5))):
+            pred = vel.compose(pred)
+        return SE3(pred.R, pred.t)
+
+    def _match_and_pose(self, obs: _Obs, guess: SE3, radius: float):
+        smap = self.seg.smap
+        nk = len(smap.keyframes)
+        local = list(range(max(0, nk - 2 * self.b.local_window), nk))
+        pids = smap.points_of(local)
+        if len(pids) < 10 or len(obs.kp) < 10:
+            return None
+        tree = cKDTree(obs.kp)
+        pose = guess
+        for it, rad in enumerate((radius, max(4.0, radius / 3))):
+            Xc = pose.apply(smap.xyz[pids])
+            front = Xc[:, 2] > 1e-3
+            proj = np.full((len(pids), 2), -1e9)
+            proj[front] = self.K.project_cam(Xc[front])
+            vis = self.K.in_image(proj, margin=-rad / 2) & front
+            cand = np.flatnonzero(vis)
+            q, k = features.window_match(proj[cand], smap.desc[pids[cand]], obs.kp, obs.desc, rad, tree=tree)
+            q = cand[q]
+            if len(q) < 12:
+                return None
+            X, px = smap.xyz[pids[q]], obs.kp[k]
+            if it == 0:
+                res = twoview.pnp_ransac(self.K, X, px, self.thr * 2, guess=pose)
+                if res is None:
+                    return None
+                pose, inl = res
+                if inl.sum() < 12:
+                    return None
+            pose, inl = twoview.refine_pose(self.K, X, px, pose, self.thr * 2)
+        return pose, pids[q[inl]], k[inl]
+
+    def _track(self, obs: _Obs) -> str:
+        smap = self.seg.smap
+        pred = self._predict(obs.frame)
+        rot = self._rotation_prior(obs)
+        if rot is not None and _angle_deg(rot.R @ self.last[-1][1].R.T) > self.cfg.sharp_turn_deg:
+            # a corner taken at this rate is (almost) a pure rotation: the map ahead is
+            # all new and PnP on the few old points underestimates the turn. Bridge it.
+            self.stats["sharp_turns"] += 1
+            self._start_bridge()
+            self._close_segment()
+            self._bridge_step(obs)
+            self._try_init(obs)
+            return "sharp turn: bridged"
+        if rot is not None and _angle_deg(rot.R @ pred.R.T) > 2.0:
+            pred = rot          # the frame-to-frame rotation disagrees with the constant velocity: a turn
+        res = self._match_and_pose(obs, pred, self.cfg.search_window_px)
+        if res is None or len(res[1]) < self.cfg.min_tracked:
+            # a sharp turn breaks the constant velocity: predict the rotation from the
+            # previous frame's matches instead (translation is small at video rate)
+            if rot is not None:
+                res_r = self._match_and_pose(obs, rot, 1.5 * self.cfg.search_window_px)
+                if res_r is not None and (res is None or len(res_r[1]) > len(res[1])):
+                    res = res_r
+        if res is not None and not self._plausible(res[0], obs.frame):
+            res = None
+        fallback = res is None or len(res[1]) < self.cfg.min_tracked
+        if fallback:
+            res2 = self._relocalize(obs)
+            if res2 is not None and not self._plausible(res2[0], obs.frame):
+                res2 = None
+            log.debug("frame %d: fallback, window %s, relocalization %s", obs.frame,
+                      None if res is None else len(res[1]), None if res2 is None else len(res2[1]))
+            if res2 is not None and (res is None or len(res2[1]) > len(res[1])):
+                res = res2
+            if res is None or len(res[1]) < max(15, self.cfg.min_tracked // 3):
+                self.stats["lost"] += 1
+                n = 0 if res is None else len(res[1])
+                self._start_bridge()
+                self._close_segment()
+                self._bridge_step(obs)
+                self._try_init(obs)
+                return f"lost ({n} matches): new segment, bridged"
+            self.stats["fallbacks"] += 1
+        pose, pids, rows = res
+        smap.desc[pids] = obs.desc[rows]        # follow the appearance along the video
+        self.since_kf += 1
+        need_kf = (fallback or len(pids) < self.cfg.keyframe_min_ratio * self.ref_kf_tracked
+                   or self.since_kf >= self.cfg.keyframe_max_gap)
+        if need_kf and self.since_kf >= self.cfg.keyframe_min_gap or fallback:
+            k = self._new_kf(obs, pose)
+            smap.add_observations(k, pids, rows)
+            self._triangulate(k)
+            self._cull(k)
+            self._bundle(k)
+            pose = smap.keyframes[k].pose
+            self.ref_kf_tracked = int((smap.keyframes[k].pids >= 0).sum())
+            self.since_kf = 0
+            self._record(obs, pose, k, True)
+            status = "keyframe"
+        else:
+            self._record(obs, pose, len(smap.keyframes) - 1, False, pids, obs.kp[rows])
+            status = "tracked"
+        self.last = [self.last[-1], (obs.frame, pose)]
+        return status
+
+    def _frame_rotation(self, prev: _Obs | None, obs: _Obs) -> np.ndarray | None:
+        """Rotation from the previous frame (cam_obs from cam_prev), on a quarter of the
+        keypoints (the rotation needs few, the brute-force matching is quadratic)."""
+        if prev is None:
+            return None
+        a, b = features.ratio_match(prev.desc[::4], obs.desc[::4], ratio=0.8)
+        if len(a) < 20:
+            return None
+        # loose: the translation since the previous frame adds parallax to near points
+        return twoview.rotation_ransac(self.K.unproject(prev.kp[::4][a]), self.K.unproject(obs.kp[::4][b]),
+                                       6 * self.cfg.ransac_px / self.K.fx, iters=60)
+
+    def _rotation_prior(self, obs: _Obs) -> SE3 | None:
+        Rd = self._frame_rotation(self.prev_obs_for_track, obs)
+        if Rd is None:
+            return None
+        p2 = self.last[-1][1]
+        R = Rd @ p2.R
+        return SE3(R, -R @ p2.center)
+
+    def _plausible(self, pose: SE3, frame: int) -> bool:
+        """A video frame cannot turn by more than MAX_TURN_DEG per frame nor jump far
+        beyond the recent speed: a PnP solution that does is a wrong one."""
+        (f1, p1), (f2, p2) = self.last[-2], self.last[-1]
+        gap = max(1, frame - f2)
+        dR = pose.R @ p2.R.T
+        ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+        step = np.linalg.norm(p2.center - p1.center) / max(1, f2 - f1)
+        jump = np.linalg.norm(pose.center - p2.center)
+        return ang <= MAX_TURN_DEG * gap and jump <= max(4 * step, 1e-9) * gap + 0.5 * step * gap
+
+    def _relocalize(self, obs: _Obs):
+        """Brute-force matching against the last keyframes' map points + PnP-RANSAC."""
+        smap = self.seg.smap
+        best = None
+        for kf in smap.keyframes[-1:-4:-1]:
+            rows = np.flatnonzero(kf.pids >= 0)
+            rows = rows[smap.alive[kf.pids[rows]]]
+            a, b = features.ratio_match(smap.desc[kf.pids[rows]], obs.desc, ratio=0.85)
+            if len(a) < 15:
+                continue
+            pids = kf.pids[rows[a]]
+            res = twoview.pnp_ransac(self.K, smap.xyz[pids], obs.kp[b], self.thr * 2)
+            if res is None:
+                continue
+            pose, inl = twoview.refine_pose(self.K, smap.xyz[pids], obs.kp[b], res[0], self.thr * 2)
+            if best is None or inl.sum() > len(best[1]):
+                best = (pose, pids[inl], b[inl])
+        return best
+
+    # -- keyframes ------------------------------------------------------------------------
+    def _new_kf(self, obs: _Obs, pose: SE3) -> int:
+        return self.seg.smap.add_keyframe(Keyframe(obs.frame, pose, obs.kp, obs.desc,
+                                                   np.full(len(obs.kp), -1, np.int64), obs.rgb))
+
+    def _triangulate(self, k: int) -> int:
+        smap = self.seg.smap
+        cur = smap.keyframes[k]
+        made = 0
+        for j in range(k - 1, max(-1, k - 3), -1):
+            ref = smap.keyframes[j]
+            ra = np.flatnonzero(ref.pids < 0)
+            rb = np.flatnonzero(cur.pids < 0)
+            if len(ra) < 8 or len(rb) < 8:
+                continue
+            qb, qa = features.epipolar_match(cur.desc[rb], ref.desc[ra], twoview.normalized(self.K, cur.kp[rb]),
+                                             twoview.normalized(self.K, ref.kp[ra]),
+                                             cur.pose.compose(ref.pose.inverse()), 2 * self.thr / self.K.fx)
+            if len(qa) == 0:
+                continue
+            X, ok = twoview.triangulate(self.K, ref.pose, cur.pose, ref.kp[ra[qa]], cur.kp[rb[qb]],
+                                        max_px=self.thr * 1.5, min_parallax_deg=0.5)
+            if ok.sum():
+                smap.add_points(X[ok], cur.desc[rb[qb[ok]]], cur.rgb[rb[qb[ok]]], j, ra[qa[ok]], k, rb[qb[ok]])
+                made += int(ok.sum())
+        return made
+
+    def _cull(self, k: int) -> None:
+        smap = self.seg.smap
+        n = smap.n
+        old = np.flatnonzero(smap.alive[:n] & (smap.first_kf[:n] <= k - 3) & (smap.first_kf[:n] >= k - 6))
+        weak = [p for p in old.tolist() if len(smap.obs[p]) < 3]
+        smap.kill(weak)
+
+    def _bundle(self, k: int) -> None:
+        smap, b = self.seg.smap, self.b
+        nk = len(smap.keyframes)
+        self.kfs_since_full += 1
+        early = nk in (6, 10, 16, 24, 35, 50, 70)
+        if early or self.kfs_since_full >= b.full_every:
+            self._full(max_iterations=b.full_iterations)
+            self.kfs_since_full = 0
+        else:
+            local = b.local_intrinsics and nk >= 10
+            bundle.adjust(smap, self.K, list(range(max(0, nk - b.local_window), nk)),
+                          refine_focal=local and b.refine_focal and self._focal_observable(),
+                          refine_pp=False, refine_dist=local and b.refine_distortion, loss=b.loss,
+                          loss_scale_px=b.loss_scale_px, max_iterations=b.local_iterations,
+                          outlier_px=2 * self.thr)
+            self.stats["local_ba"] += 1
+
+    def _focal_observable(self) -> bool:
+        """Under forward translation the focal trades against the points' lateral
+        spread; it is fixed by rotation, so wait until the keyframes have turned."""
+        if self.focal_free:
+            return True
+        z = np.array([kf.pose.R[2] for kf in self.seg.smap.keyframes])     # viewing directions
+        spread = np.degrees(np.arccos(np.clip(z @ z[0], -1, 1))).max()
+        self.focal_free = spread >= self.b.focal_min_rotation_deg
+        return self.focal_free
+
+    def _full(self, max_iterations: int, final: bool = False) -> None:
+        """Full BA. The principal point trades against the rotations under forward
+        motion, so it is refined only by the final BA, which also frees p1 p2 (OPENCV);
+        that result is kept only if fx and fy stay together, else the RADIAL one."""
+        b = self.b
+        smap = self.seg.smap
+        nk = len(smap.keyframes)
+        calib = nk >= 8
+        kw = dict(refine_focal=calib and b.refine_focal and self._focal_observable(),
+                  refine_dist=calib and b.refine_distortion, loss=b.loss, loss_scale_px=b.loss_scale_px,
+                  max_iterations=max_iterations, outlier_px=2 * self.thr)
+        if final and calib and b.refine_principal_point and self._focal_observable():
+            res = bundle.adjust(smap, self.K, list(range(nk)), refine_pp=True, **kw)
+            if b.refine_distortion:
+                saved = (self.K, smap.xyz.copy(), [kf.pose for kf in smap.keyframes])
+                res2 = bundle.adjust(smap, res.K, list(range(nk)), refine_pp=True, model="OPENCV", **kw)
+                if abs(res2.K.fx - res2.K.fy) < 0.005 * res2.K.fx:
+                    res = res2
+                else:
+                    smap.xyz[:] = saved[1]
+                    for kf, p in zip(smap.keyframes, saved[2]):
+                        kf.pose = p
+        else:
+            res = bundle.adjust(smap, self.K, list(range(nk)), refine_pp=False, **kw)
+        self.K = res.K
+        self.seg.full_bas += 1
+        self.stats["full_ba"] += 1
+        log.debug("full BA %d keyframes: fx %.1f k1 %.3f, cost %.3g -> %.3g", nk, self.K.fx,
+                  self.K.k1, res.initial_cost, res.final_cost)
+
+    # -- bookkeeping ------------------------------------------------------------------------
+    def _record(self, obs: _Obs, pose: SE3, ref_kf: int, is_kf: bool, pids=None, px=None) -> None:
+        kfp = self.seg.smap.keyframes[ref_kf].pose
+        self.seg.tracks.append(FrameTrack(obs.frame, obs.time, pose, ref_kf, pose.compose(kfp.inverse()),
+                                          np.zeros(0, int) if pids is None else pids,
+                                          np.zeros((0, 2)) if px is None else px, is_kf))
+
+    def _close_segment(self) -> None:
+        seg = self.seg
+        self.seg, self.ref, self.pending, self.last = None, None, [], []
+        if seg is None:
+            return
+        if len(seg.smap.keyframes) >= 3:
+            self.seg = seg
+            self._full(max_iterations=self.b.final_iterations, final=True)
+            self.seg = None
+        self.segments.append(seg)

@@ -1,0 +1,86 @@
+"""Self-calibrating bundle adjustment on a hand-made scene with known answers."""
+from __future__ import annotations
+
+import numpy as np
+
+from crossview.geometry.pinhole import Intrinsics
+from crossview.geometry.transforms import SE3, rotation_from_axis_angle
+from crossview.ground import bundle
+from crossview.ground.slam_map import Keyframe, SlamMap
+
+K_TRUE = Intrinsics(480, 300, 250.0, 250.0, 241.0, 148.0, -0.25, 0.07, 0.0, 0.0)
+
+
+def scene(rng, n_cams=10, n_pts=600):
+    pts = np.column_stack([rng.uniform(-15, 15, n_pts), rng.uniform(-4, 3, n_pts), rng.uniform(6, 40, n_pts)])
+    poses = []
+    for i in range(n_cams):
+        # a drive that turns: forward motion alone cannot fix the focal
+        R = rotation_from_axis_angle(np.array([0.01 * np.sin(i), np.radians(3.0 * i), 0.0]))
+        C = np.array([0.4 * i, 0.02 * np.cos(i), 1.0 * i])
+        poses.append(SE3(R, -R @ C))
+    return pts, poses
+
+
+def build_map(K, pts, poses, rng, noise=0.3):
+    smap = SlamMap()
+    obs = []
+    for i, p in enumerate(poses):
+        Xc = p.apply(pts)
+        px = K.project_cam(Xc) + rng.normal(0, noise, (len(pts), 2))
+        ok = (Xc[:, 2] > 0.5) & K.in_image(px)
+        rows = np.full(len(pts), -1)
+        rows[ok] = np.arange(ok.sum())
+        smap.add_keyframe(Keyframe(i, p, px[ok], np.zeros((ok.sum(), 32), np.uint8),
+                                   np.full(ok.sum(), -1, np.int64), np.zeros((ok.sum(), 3), np.uint8)))
+        obs.append(rows)
+    obs = np.array(obs)
+    seen = np.flatnonzero((obs >= 0).sum(0) >= 3)
+    for j in seen.tolist():
+        ks = np.flatnonzero(obs[:, j] >= 0)
+        pid = smap.add_points(pts[j][None], np.zeros((1, 32), np.uint8), np.zeros((1, 3), np.uint8),
+                              int(ks[0]), obs[ks[0], j:j + 1], int(ks[1]), obs[ks[1], j:j + 1])
+        for k in ks[2:].tolist():
+            smap.add_observations(k, pid, obs[k, j:j + 1])
+    return smap
+
+
+def test_self_calibration_recovers_focal_and_distortion():
+    rng = np.random.default_rng(0)
+    pts, poses = scene(rng)
+    smap = build_map(K_TRUE, pts, poses, rng)
+    # start 6 % off in focal, without distortion, points and poses perturbed
+    K0 = Intrinsics(480, 300, 265.0, 265.0, 239.5, 149.5)
+    smap.xyz[:smap.n] += rng.normal(0, 0.05, (smap.n, 3))
+    for kf in smap.keyframes[2:]:
+        kf.pose = SE3(kf.pose.R, kf.pose.t + rng.normal(0, 0.02, 3))
+    for _ in range(3):
+        res = bundle.adjust(smap, K0, list(range(len(smap.keyframes))), max_iterations=50, outlier_px=3.0)
+        K0 = res.K
+    assert abs(K0.fx - K_TRUE.fx) / K_TRUE.fx < 0.005
+    assert abs(K0.k1 - K_TRUE.k1) < 0.01
+    assert abs(K0.cx - K_TRUE.cx) < 1.0
+
+
+def test_local_window_keeps_fixed_keyframes():
+    rng = np.random.default_rng(1)
+    pts, poses = scene(rng, n_cams=8)
+    smap = build_map(K_TRUE, pts, poses, rng, noise=0.2)
+    before = [kf.pose for kf in smap.keyframes]
+    smap.keyframes[7].pose = SE3(poses[7].R, poses[7].t + np.array([0.05, -0.03, 0.04]))
+    bundle.adjust(smap, K_TRUE, [6, 7], refine_focal=False, refine_pp=False, refine_dist=False)
+    for k in range(6):      # outside the window: untouched
+        assert np.allclose(smap.keyframes[k].pose.t, before[k].t)
+    assert np.linalg.norm(smap.keyframes[7].pose.t - poses[7].t) < 0.02
+
+
+def test_outlier_observations_are_removed():
+    rng = np.random.default_rng(2)
+    pts, poses = scene(rng, n_cams=6)
+    smap = build_map(K_TRUE, pts, poses, rng, noise=0.1)
+    kf = smap.keyframes[3]
+    bad = np.flatnonzero(kf.pids >= 0)[:20]
+    kf.kp[bad] += 25.0
+    res = bundle.adjust(smap, K_TRUE, list(range(6)), refine_focal=False, refine_pp=False, refine_dist=False)
+    assert res.removed >= 20
+    assert (kf.pids[bad] < 0).all()

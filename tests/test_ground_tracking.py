@@ -1,0 +1,137 @@
+"""Tracking and the ground stage end to end on a tiny rendered corridor."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from ground_scene import K_SCENE, frames  # noqa: E402
+
+from crossview import pipeline  # noqa: E402
+from crossview.config import Config  # noqa: E402
+from crossview.errors import InputError  # noqa: E402
+from crossview.evaluation.metrics import ate  # noqa: E402
+from crossview.executor import Executor  # noqa: E402
+from crossview.ground import features, frames as frame_checks  # noqa: E402
+from crossview.ground.finalize import segment_poses  # noqa: E402
+from crossview.ground.tracker import Tracker  # noqa: E402
+from crossview.io.colmap import read_colmap_model  # noqa: E402
+from crossview.io.pointcloud import read_las  # noqa: E402
+from crossview.io.trajectory import read_tum  # noqa: E402
+from crossview.io.video import write_video  # noqa: E402
+from crossview.workspace import Workspace  # noqa: E402
+
+N = 30
+
+
+@pytest.fixture(scope="module")
+def corridor():
+    return frames(N)
+
+
+def _cfg(**ground):
+    cfg = Config()
+    g = cfg.ground.model_copy(update={"n_features": 1200, "focal_guess_px": K_SCENE.fx, **ground})
+    return cfg.model_copy(update={"ground": g})
+
+
+def test_window_match_finds_shifted_keypoints():
+    rng = np.random.default_rng(0)
+    kp = rng.uniform(0, 300, (400, 2))
+    desc = rng.integers(0, 256, (400, 32), dtype=np.uint8)
+    proj = kp[:100] + rng.normal(0, 2, (100, 2))
+    q, k = features.window_match(proj, desc[:100], kp, desc, radius=8.0)
+    assert len(q) >= 95 and np.all(q == k)
+
+
+def test_frame_checks():
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (60, 80), dtype=np.uint8)
+    assert frame_checks.frame_problem(np.zeros_like(img), None).startswith("black")
+    assert frame_checks.frame_problem(img, img).startswith("frozen")
+    assert frame_checks.frame_problem(img, 255 - img) is None
+
+
+def test_tracker_registers_every_frame(corridor):
+    imgs, poses = corridor
+    tr = Tracker(K_SCENE, _cfg().ground)
+    for i, im in enumerate(imgs):
+        tr.feed(i, i / 30, cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), im)
+    segs = tr.finish()
+    assert len(segs) == 1
+    fp = segment_poses(segs[0], tr.K)
+    assert [p.frame for p in fp] == list(range(N))
+    c = np.array([p.pose.center for p in fp])
+    ref = np.array([poses[p.frame].center for p in fp])
+    path = np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()
+    assert ate(c, ref)["rmse_m"] < 0.03 * path
+
+
+def _ws(tmp_path, imgs) -> Workspace:
+    ws = Workspace(tmp_path / "ws")
+    ws.ground_inputs.mkdir(parents=True)
+    write_video(ws.ground_inputs / "video.mp4", imgs, fps=30, crf=12)
+    return ws
+
+
+def test_stage_outputs_and_bad_frames(tmp_path, corridor):
+    imgs, _ = corridor
+    imgs = list(imgs)
+    imgs[12] = np.zeros_like(imgs[12])          # a black frame
+    imgs[20] = imgs[19].copy()                  # a frozen one
+    ws = _ws(tmp_path, imgs)
+    with Executor("sync") as ex:
+        rep = pipeline.run_stage(pipeline.STAGES["ground"], ws, _cfg(), ex)
+    c = rep.counts
+    assert c["frames"] == N and c["registered"] == N - 2 and c["segments"] == 1
+    t, P = read_tum(ws.ground("trajectory.tum"))
+    assert len(t) == N - 2
+    assert np.allclose(t[:3], np.arange(3) / 30, atol=1e-3)
+    status = ws.ground("frames.csv").read_text()
+    assert "black" in status and "frozen" in status
+    model = read_colmap_model(ws.ground("sparse"))
+    ids = {im.image_id for im in model.images}
+    assert 1 in ids and 13 not in ids and 21 not in ids
+    assert model.images[0].name == "frame_000000.png"
+    assert model.points is not None and len(model.points) > 100
+    dense = read_las(ws.ground("dense.las"))
+    assert c["dense_keyframes"] >= 2 and len(dense) > 100 and dense.visibility is not None
+    assert set(np.unique(dense.visibility.ids)) <= ids
+    intr = json.loads(ws.ground("intrinsics.json").read_text())
+    assert intr["width"] == K_SCENE.width
+
+
+def test_no_usable_frame_is_input_error(tmp_path):
+    ws = _ws(tmp_path, [np.zeros((96, 160, 3), np.uint8)] * 5)
+    with Executor("sync") as ex, pytest.raises(InputError):
+        pipeline.run_stage(pipeline.STAGES["ground"], ws, _cfg(), ex)
+
+
+def test_undecodable_video_is_input_error(tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    ws.ground_inputs.mkdir(parents=True)
+    (ws.ground_inputs / "video.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 8)
+    with Executor("sync") as ex, pytest.raises(InputError):
+        pipeline.run_stage(pipeline.STAGES["ground"], ws, _cfg(), ex)
+
+
+def test_plane_sweep_depth_on_known_poses(corridor):
+    """Depth maps with the true poses land on the corridor's planes."""
+    from crossview.ground import dense
+
+    imgs, poses = corridor
+    Kn, m1, m2 = dense.undistorter(K_SCENE, 960, 2)
+    g = [cv2.cvtColor(cv2.remap(im, m1, m2, cv2.INTER_LINEAR), cv2.COLOR_BGR2GRAY) for im in imgs[:9]]
+    r = dense.depth_map({"K": Kn, "image": g[4], "pose": poses[4], "depth_range": (1.0, 80.0), "planes": 64,
+                         "nb_images": [g[2], g[6]], "nb_poses": [poses[2], poses[6]]})
+    assert np.isfinite(r["depth"]).mean() > 0.3
+    X, _, _ = dense._backproject(Kn, r["depth"], poses[4], stride=2)
+    # distance to the nearest of the walls x = +-4, floor y = 1.6, ceiling y = -4, far wall z = 80
+    d = np.min(np.abs(np.stack([X[:, 0] + 4, X[:, 0] - 4, X[:, 1] - 1.6, X[:, 1] + 4, X[:, 2] - 80], 1)), axis=1)
+    assert np.median(d) < 0.08
+    assert np.mean(d < 0.3) > 0.8
