@@ -146,12 +146,16 @@ def cmd_run(args, stages: list[str] | None = None, force: bool = False, strict: 
             need = tuple(n for n in ("satellite", "ground") if n in names and STAGES[n].built)
             if any(n in names for n in ("satellite", "ground")):
                 inspect_workspace(ws, ex, need=need, tolerate_bad_images=True)
-            result = run_pipeline(ws, cfg, ex, names, force=force or getattr(args, "force", False))
+            result = run_pipeline(ws, cfg, ex, names, force=force or getattr(args, "force", False),
+                                  keep_going=not strict)
         _print_outcomes(result, ws)
         if result.not_built:
             print(f"not built yet: {', '.join(result.not_built)} "
                   f"(their issues are open; nothing was faked for them)", file=sys.stderr)
-        blocked = [o.stage for o in result.outcomes if o.status in ("not built", "blocked")]
+        failed = [o for o in result.outcomes if o.status == "failed"]
+        for o in failed:
+            print(f"failed: {o.stage}: {o.detail}", file=sys.stderr)
+        blocked = [o.stage for o in result.outcomes if o.status in ("not built", "blocked", "failed")]
         if len(names) == 1 and blocked:
             raise StageNotBuilt(names[0])
         return 2 if blocked and strict else 0

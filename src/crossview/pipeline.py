@@ -203,7 +203,7 @@ def run_stage(spec: StageSpec, ws: Workspace, cfg: Config, executor: Executor) -
 @dataclass
 class StageOutcome:
     stage: str
-    status: str               # ran | fresh | not built | blocked
+    status: str               # ran | fresh | not built | blocked | failed (keep_going only)
     detail: str = ""
     report: StageReport | None = None
 
@@ -230,9 +230,12 @@ def parse_stage_list(text: str | None) -> list[str]:
 
 
 def run_pipeline(ws: Workspace, cfg: Config, executor: Executor, stages: list[str], *,
-                 force: bool = False, on_stage: Callable[[StageOutcome], None] | None = None) -> PipelineResult:
+                 force: bool = False, on_stage: Callable[[StageOutcome], None] | None = None,
+                 keep_going: bool = False) -> PipelineResult:
     """Run the requested stages in order. A re-run upstream stage makes the ones after
-    it stale through the mtimes of its outputs, which are their inputs."""
+    it stale through the mtimes of its outputs, which are their inputs. With
+    `keep_going` (the demo), a stage refusing its input is recorded as failed, the
+    stages needing it are blocked, and the others still run."""
     result = PipelineResult()
     unavailable: dict[str, str] = {}
     for name in stages:
@@ -248,6 +251,13 @@ def run_pipeline(ws: Workspace, cfg: Config, executor: Executor, stages: list[st
             reason = "forced" if force else staleness(spec, ws, cfg)
             if reason is None:
                 outcome = StageOutcome(name, "fresh", "outputs up to date")
+            elif keep_going:
+                try:
+                    outcome = StageOutcome(name, "ran", reason, run_stage(spec, ws, cfg, executor))
+                except InputError as err:
+                    log.error("%s failed: %s", name, err.line())
+                    outcome = StageOutcome(name, "failed", err.line())
+                    unavailable[name] = "failed"
             else:
                 outcome = StageOutcome(name, "ran", reason, run_stage(spec, ws, cfg, executor))
         result.outcomes.append(outcome)

@@ -85,13 +85,22 @@ def drive_along(centerline: np.ndarray, height_fn: Callable[[np.ndarray, np.ndar
                 vibration_deg: float = 0.25,
                 is_road: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> Drive:
     path = lane_path(centerline, lane_offset_m, is_road)
-    dense, s = _resample(path, 0.05)
+    dense, _ = _resample(path, 0.05)
+    # Offsetting a polyline to the lane leaves cusps and small loops at tight inner
+    # corners, where the heading would spin by 90 deg or more within a frame (no car
+    # does that, and no tracker could follow it): smoothing over ~3 m of path removes them.
+    from scipy.ndimage import gaussian_filter1d
+
+    dense = gaussian_filter1d(dense, 60.0, axis=0, mode="nearest")
+    dense, s = _resample(dense, 0.05)
     tang = np.gradient(dense, axis=0)
     heading = np.unwrap(np.arctan2(tang[:, 1], tang[:, 0]))
     curvature = np.abs(np.gradient(heading) / 0.05)
-    from scipy.ndimage import uniform_filter1d
+    from scipy.ndimage import maximum_filter1d, uniform_filter1d
 
-    curvature = uniform_filter1d(curvature, 200)
+    # the tightest bend within 10 m sets the speed there (an average would let the
+    # vehicle swing through a kink at full speed)
+    curvature = uniform_filter1d(maximum_filter1d(curvature, 200), 200)
     # slow down to keep lateral acceleration under ~2 m/s^2 in corners
     v = np.minimum(speed_mps, np.sqrt(2.0 / np.maximum(curvature, 1e-6)))
     v = uniform_filter1d(v, 400)

@@ -25,7 +25,7 @@ from crossview.workspace import Workspace
 
 log = logging.getLogger("crossview.synth")
 
-TRUTH_VERSION = 2               # 2: the truth mesh keeps only faces visible from outside
+TRUTH_VERSION = 3               # 2: truth mesh of outside-visible faces; 3: drive without heading spins at corners
 SAT_BLOCK_ROWS = 256            # a multiple of MS_FACTOR
 FRAMES_PER_TASK = 40
 DSM_GSD = 0.5
