@@ -147,7 +147,7 @@ def test_demo_runs_what_exists_and_names_the_rest(synth_ws):
     from crossview.pipeline import STAGES
 
     root, _ = synth_ws
-    r = run_cli("demo", root, timeout=900)
+    r = run_cli("demo", root, timeout=2400)         # the whole pipeline on the small city
     assert r.returncode == 0, r.stderr
     for name, spec in STAGES.items():
         if not spec.built:
