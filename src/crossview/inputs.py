@@ -167,16 +167,16 @@ def inspect_workspace(ws: Workspace, executor: Executor, *, need: tuple[str, ...
     sat_paths = ws.satellite_images()
     if ws.satellite_inputs.is_dir() and not sat_paths and "satellite" in need:
         raise InputError("no satellite images (*.tif, *.ntf, *.jp2)", ws.satellite_inputs)
-    if tolerate_bad_images:
-        infos, dropped = inspect_satellite_images(sat_paths, executor)
-        if dropped and len(infos) < 2 and "satellite" in need:
-            raise InputError(f"fewer than two usable images ({len(infos)}; "
-                             + "; ".join(f"{k}: {v}" for k, v in dropped.items()) + ")", ws.satellite_inputs)
-        for name, why in dropped.items():
-            log.warning("inputs: %s is not usable: %s", name, why)
-        satellite = tuple(infos)
-    else:
-        satellite = tuple(executor.map(inspect_satellite_image, sat_paths, desc="satellite images", unit="img"))
+    infos, dropped = inspect_satellite_images(sat_paths, executor)
+    if dropped and not tolerate_bad_images:
+        name, why = next(iter(dropped.items()))
+        raise InputError(why, ws.satellite_inputs / name)
+    if dropped and len(infos) < 2 and "satellite" in need:
+        raise InputError(f"fewer than two usable images ({len(infos)}; "
+                         + "; ".join(f"{k}: {v}" for k, v in dropped.items()) + ")", ws.satellite_inputs)
+    for name, why in dropped.items():
+        log.warning("inputs: %s is not usable: %s", name, why)
+    satellite = tuple(infos)
     ground = inspect_ground(ws)
     if not satellite and ground is None:
         raise InputError("no inputs: expected inputs/satellite/*.tif and/or inputs/ground/ (video or frames/)",

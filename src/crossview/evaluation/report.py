@@ -23,7 +23,7 @@ def _fig_png(fig) -> bytes:
     return buf.getvalue()
 
 
-def _dsm_figures(ws: Workspace) -> list[tuple[str, bytes]]:
+def _dsm_figures(ws: Workspace, metrics: dict) -> list[tuple[str, bytes]]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -42,9 +42,10 @@ def _dsm_figures(ws: Workspace) -> list[tuple[str, bytes]]:
         from crossview.io.pointcloud import read_las
 
         layers["combined"] = highest_per_cell(read_las(ws.registration("fused.las")).xyz, truth.transform, truth.shape)
-    if "satellite-only" in layers:          # error maps after the metrics' translation alignment
-        from crossview.evaluation.stage import align_to_reference
-        ref, _ = align_to_reference(layers["satellite-only"], ref, abs(truth.transform.a))
+    offset = metrics.get("satellite", {}).get("dsm_offset_m")
+    if offset is not None:                  # error maps after the metrics' translation alignment
+        from crossview.evaluation.stage import shift_reference
+        ref = shift_reference(ref, offset, abs(truth.transform.a))
     figs = []
     cols = len(layers) + 1
     fig, axes = plt.subplots(1, cols, figsize=(4.2 * cols, 4))
@@ -110,7 +111,7 @@ def _metrics_table(metrics: dict) -> str:
 
 
 def write_report(ws: Workspace, metrics: dict) -> None:
-    figs = _dsm_figures(ws) + _trajectory_figure(ws)
+    figs = _dsm_figures(ws, metrics) + _trajectory_figure(ws)
     parts = []
     for name, png in figs:
         write_bytes(ws.evaluation("figures") / name, png)

@@ -49,12 +49,21 @@ def align_to_reference(est: np.ndarray, ref: np.ndarray, cell_m: float, search_m
     benchmarks do (IARPA MVS, Bosch et al. 2016): without ground control an RPC-only DSM
     is offset by the images' common pointing error, which no matcher can see. Returns
     (moved reference, (dx, dy, dz) in metres of the estimate relative to the truth)."""
-    from crossview.satellite.coregister import apply_shift, estimate_shift
+    from crossview.satellite.coregister import estimate_shift
 
     s = estimate_shift(est, ref, int(np.ceil(search_m / cell_m)))
     if not np.isfinite(s.cost_m):
         return ref, (0.0, 0.0, 0.0)
-    return apply_shift(ref, s.dx_cells, s.dy_cells, s.dz_m), (s.dx_cells * cell_m, -s.dy_cells * cell_m, s.dz_m)
+    offset = (s.dx_cells * cell_m, -s.dy_cells * cell_m, s.dz_m)
+    return shift_reference(ref, offset, cell_m), offset
+
+
+def shift_reference(ref: np.ndarray, offset_m, cell_m: float) -> np.ndarray:
+    """The reference moved by an offset (east, north, up in metres) found by `align_to_reference`."""
+    from crossview.satellite.coregister import apply_shift
+
+    dx, dy, dz = offset_m
+    return apply_shift(ref, dx / cell_m, -dy / cell_m, dz)
 
 
 def evaluate_satellite(ws: Workspace, truth) -> dict:
@@ -159,9 +168,10 @@ def evaluate_registration(ws: Workspace) -> dict:
     return out
 
 
-def evaluate_combined(ws: Workspace, truth) -> dict:
+def evaluate_combined(ws: Workspace, truth, satellite_offset_m=None) -> dict:
     """Seed Table 3: the fused cloud's DSM against the satellite-only DSM, on the truth grid,
-    over the cells both cover."""
+    over the cells both cover. `satellite_offset_m`: the satellite DSM's alignment, when
+    `evaluate_satellite` already found it."""
     from crossview.evaluation.metrics import dsm_errors
     from crossview.io.pointcloud import read_las
 
@@ -174,7 +184,11 @@ def evaluate_combined(ws: Workspace, truth) -> dict:
     both = np.isfinite(combined) & np.isfinite(sat)
     # the ground cloud is registered to the satellite DSM, so both carry its absolute
     # offset: one alignment, found on the satellite DSM, serves both
-    ref, _ = align_to_reference(sat, truth.data.astype(np.float64), abs(truth.transform.a))
+    ref, cell = truth.data.astype(np.float64), abs(truth.transform.a)
+    if satellite_offset_m is not None:
+        ref = shift_reference(ref, satellite_offset_m, cell)
+    else:
+        ref, _ = align_to_reference(sat, ref, cell)
     return {"dsm_rmse_m": dsm_errors(combined, ref, mask=both).rmse_m,
             "satellite_dsm_rmse_m": dsm_errors(sat, ref, mask=both).rmse_m}
 
@@ -307,7 +321,7 @@ def evaluate_workspace(ws: Workspace, cfg: Config, only: tuple[str, ...] | None 
             if vals:
                 metrics[STAGE_GROUPS[stage]] = vals
     if want("register"):
-        comb = evaluate_combined(ws, truth)
+        comb = evaluate_combined(ws, truth, metrics.get("satellite", {}).get("dsm_offset_m"))
         if comb:
             metrics["combined"] = comb
     t, m = _timings(ws)

@@ -201,7 +201,7 @@ class Tracker:
 
     # -- tracking -----------------------------------------------------------------------
     def _predict(self, frame: int) -> SE3:
-        (f1, p1), (f2, p2) = self.last[-2], self.last[-1]
+        (_, p1), (f2, p2) = self.last[-2], self.last[-1]
         vel = p2.compose(p1.inverse())
         pred = p2
         for _ in range(max(1, min(frame - f2, 5))):

@@ -70,10 +70,7 @@ def _bad(disp: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
 
 def matcher_comparison(ws: Workspace, max_tiles: int = 2) -> dict:
     """Both matchers on the best pair's tiles (rebuilt exactly as the stage did)."""
-    import dataclasses
-
     from crossview.config import Config
-    from crossview.geometry.rpc import RPCModel
     from crossview.io.mesh import read_mesh
     from crossview.satellite.grid import Grid, tiles
     from crossview.satellite.pair_tile import PairTileTask, matcher, rectified_tile

@@ -22,6 +22,8 @@ next to buildings) than cells.
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from numba import njit, prange
 
@@ -29,11 +31,9 @@ from numba import njit, prange
 def median_fusion(stack: np.ndarray, min_support: int = 2) -> np.ndarray:
     """stack (K, H, W) with NaN holes -> (H, W) float32."""
     n = np.isfinite(stack).sum(axis=0)
-    with np.errstate(all="ignore"):
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(stack, axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)      # all-NaN cells: NaN is the answer
+        med = np.nanmedian(stack, axis=0)
     med[n < min(min_support, stack.shape[0])] = np.nan
     return med.astype(np.float32)
 

@@ -76,31 +76,32 @@ def write_pair(ws, k: int, grid: Grid, dsm: np.ndarray, parts: list) -> None:
                   crs_wkt=_crs(grid))
 
 
-def ortho_views(views: list[View], rpcs: dict[int, RPCModel], images: list[np.ndarray], with_ms: bool
+def ortho_views(views: list[View], rpcs: dict[int, RPCModel], images: list[np.ndarray]
                 ) -> tuple[list[OrthoView], list[int]]:
+    """The oriented views (MS read once) and their preference order, most nadir first."""
     idx = sorted(rpcs)
     out = []
     for i in idx:
         v = views[i]
-        ms = read_ms(v) if with_ms else None
+        ms = read_ms(v)
         A = pan_to_ms_affine(rpcs[i], v.ms.rpc, rpcs[i].height_off) if ms is not None else None
         out.append(OrthoView(images[i], rpcs[i], ms, A, v.pan.width / v.ms.width if ms is not None else 1.0))
     order = sorted(range(len(idx)), key=lambda j: views[idx[j]].pan.off_nadir_deg)
     return out, order
 
 
-def _orthos(views, rpcs, grid, dsm, images, with_ms):
-    ov, order = ortho_views(views, rpcs, images, with_ms)
-    pan, ms, used = true_ortho(dsm, grid, ov, order)
+def _orthos(sources: tuple[list[OrthoView], list[int]], grid: Grid, dsm: np.ndarray):
+    ov, order = sources
+    pan, ms, _ = true_ortho(dsm, grid, ov, order)
     if ms is not None:
         factor = float(np.median([v.ms_factor for v in ov if v.ms is not None]))
         ms = pansharpen(pan, ms, factor)
-    return pan, ms, used
+    return pan, ms
 
 
-def fusion_guide(views, rpcs, grid: Grid, dsm: np.ndarray, images) -> np.ndarray:
+def fusion_guide(sources, grid: Grid, dsm: np.ndarray) -> np.ndarray:
     """The orthophoto the adaptive fusion compares neighbours in (from the median DSM)."""
-    pan, ms, _ = _orthos(views, rpcs, grid, dsm, images, with_ms=True)
+    pan, ms = _orthos(sources, grid, dsm)
     g = ms[:3] if ms is not None and ms.shape[0] >= 3 else pan[None]
     return np.where(np.isfinite(g), g, 0.0).astype(np.float32)
 
@@ -109,9 +110,9 @@ def _u16(a: np.ndarray) -> np.ndarray:
     return np.clip(np.nan_to_num(a, nan=0.0), 0, 65535).round().astype(np.uint16)
 
 
-def write_orthos(ws, views, rpcs, grid: Grid, dsm: np.ndarray, images) -> np.ndarray:
+def write_orthos(ws, views, rpcs, sources, grid: Grid, dsm: np.ndarray) -> np.ndarray:
     """pan_ortho.tif, ortho.tif (R, G, B, NIR when MS exists, else PAN), ndvi.tif; returns 8-bit RGB (3, H, W)."""
-    pan, ms, used = _orthos(views, rpcs, grid, dsm, images, with_ms=True)
+    pan, ms = _orthos(sources, grid, dsm)
     crs = _crs(grid)
     write_raster(ws.satellite("pan_ortho.tif"), Raster(_u16(pan), grid.transform, crs, 0, ("PAN",)))
     if ms is not None:

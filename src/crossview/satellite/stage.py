@@ -18,7 +18,7 @@ from crossview.satellite import products
 from crossview.satellite.consistency import reject_inconsistent
 from crossview.satellite.coregister import apply_shift, estimate_shift
 from crossview.satellite.fusion import adaptive_fusion, median_fusion
-from crossview.satellite.grid import Grid, tiles
+from crossview.satellite.grid import tiles
 from crossview.inputs import inspect_satellite_images
 from crossview.satellite.inventory import build_inventory
 from crossview.satellite.orientation import height_range, orient
@@ -94,6 +94,7 @@ def run(ctx) -> None:
             pair_dsm[k] = apply_shift(pair_dsm[k], s.dx_cells, s.dy_cells, s.dz_m)
         stack = np.stack(pair_dsm)
     with rep.phase("fusion"):
+        sources = products.ortho_views(inv.views, rpcs, images)       # read once: guide and final ortho
         med = median_fusion(stack, cfg.fusion.min_support)
         products.write_dsm(ws.satellite("dsm_median.tif"), grid, med)
         if cfg.fusion.method == "adaptive":
@@ -103,14 +104,14 @@ def run(ctx) -> None:
                                                   hr, height_sigma_m=f.height_sigma_m, min_score=f.min_ncc,
                                                   edge_radius=f.edge_radius_cells)
                 rep.counts.update(info)
-            guide = products.fusion_guide(inv.views, rpcs, grid, median_fusion(stack, 1), images)
-            dsm, support = adaptive_fusion(stack, guide, window_px=f.window_px, color_sigma=f.color_sigma,
-                                           height_sigma_m=f.height_sigma_m, min_support=f.min_support)
+            guide = products.fusion_guide(sources, grid, median_fusion(stack, 1))
+            dsm, _ = adaptive_fusion(stack, guide, window_px=f.window_px, color_sigma=f.color_sigma,
+                                     height_sigma_m=f.height_sigma_m, min_support=f.min_support)
         else:
             dsm = med
         products.write_dsm(ws.satellite("dsm.tif"), grid, dsm)
     with rep.phase("orthophoto"):
-        ortho = products.write_orthos(ws, inv.views, rpcs, grid, dsm, images)
+        ortho = products.write_orthos(ws, inv.views, rpcs, sources, grid, dsm)
     with rep.phase("cloud"):
         n_cloud = products.write_cloud(ws.satellite("cloud.las"), grid, dsm, ortho)
     rep.counts.update(images=len(inv.views), dropped=len(inv.dropped), pairs=len(pairs), tiles=len(tl),
