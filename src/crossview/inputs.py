@@ -137,7 +137,7 @@ def inspect_ground(ws: Workspace) -> GroundInput | None:
     return GroundInput(infos, tuple(frames), size, gps)
 
 
-def inspect_or_reason(path: Path) -> SatelliteImageInfo | str:
+def inspect_satellite_image_or_reason(path: Path) -> SatelliteImageInfo | str:
     """`inspect_satellite_image`, or why the image cannot be used (an executor task)."""
     try:
         return inspect_satellite_image(path)
@@ -149,7 +149,7 @@ def inspect_satellite_images(paths: list[Path], executor: Executor
                              ) -> tuple[list[SatelliteImageInfo], dict[str, str]]:
     """The usable images, and file name -> problem for the others."""
     infos, dropped = [], {}
-    for p, r in zip(paths, executor.map(inspect_or_reason, paths, desc="satellite images", unit="img")):
+    for p, r in zip(paths, executor.map(inspect_satellite_image_or_reason, paths, desc="satellite images", unit="img")):
         if isinstance(r, str):
             dropped[p.name] = r
         else:
