@@ -170,3 +170,57 @@ def test_subdivision_splits_long_faces_only():
     assert (parent == 1).sum() == 1 and (parent == 0).sum() == 4 ** 3
     area = lambda tt: 0.5 * np.linalg.norm(np.cross(tt[:, 1] - tt[:, 0], tt[:, 2] - tt[:, 0]), axis=1)  # noqa: E731
     assert area(t[parent == 0]).sum() == pytest.approx(50.0)
+
+
+def test_blend_sets_rank_weight_and_never_mix_the_ortho():
+    from crossview.texture.blend import blend_sets
+
+    # faces 0, 1 labelled with view 1, face 2 with the ortho (view 0); views 1..4 ground
+    face = np.array([0, 0, 0, 0, 0, 1, 1, 2, 2])
+    view = np.array([1, 2, 3, 4, 0, 1, 2, 0, 1])
+    cost = np.array([1.0, 2.0, 3.0, 4.0, 0.5, 1.0, 1.0, 1.0, 0.0])
+    quality = np.array([10.0, 5.0, 20.0, 1.0, 9.0, 4.0, 4.0, 1.0, 9.0])
+    fraction = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5, 1.0, 1.0])
+    labels = np.array([1, 1, 0])
+    is_ortho = np.array([True, False, False, False, False])
+    bs = blend_sets(face, view, cost, quality, fraction, labels, is_ortho, 3, 0.9)
+    got = sorted(zip(bs.face.tolist(), bs.view.tolist(), bs.weight.round(3).tolist()))
+    # face 0: the two cheapest other ground views, weight = quality ratio capped at 1;
+    # face 1: view 2 sees too little of it; face 2 is the ortho's: never blended
+    assert got == [(0, 2, 0.5), (0, 3, 1.0)]
+    assert (np.diff(bs.view) >= 0).all()
+    assert not len(blend_sets(face, view, cost, quality, fraction, labels, is_ortho, 1, 0.9))
+
+
+def test_blending_views_averages_their_noise():
+    from crossview.texture.blend import blend_sets
+
+    v, f = grid(4)
+    pose = look_at([2.0, -1.5, 2.5], [2.0, 2.0, 0.0])
+    views = [ortho_view(top_ortho())] + [ground_view(f"g{k}", K, pose) for k in range(4)]
+    clean = _checker(K.height, K.width, period=8)
+    rng = np.random.default_rng(3)
+    noisy = {k: np.clip(clean + rng.normal(0, 20, clean.shape), 0, 255).astype(np.uint8) for k in range(1, 5)}
+    project = lambda X: views[1].project(X)[0]  # noqa: E731
+    labels = np.ones(len(f), np.int64)
+    pairs, edge_verts = face_adjacency(f)
+    n = len(f)
+    face, view = np.repeat(np.arange(n), 4), np.tile(np.arange(1, 5), n)
+    ones = np.ones(len(face))
+    is_ortho = np.array([True, False, False, False, False])
+    p = TextureParams(atlas_size=512, global_adjustment=False, local_poisson=False)
+
+    def texels(imgs, n_views):
+        bs = blend_sets(face, view, ones, ones, ones, labels, is_ortho, n_views, 0.9)
+        sel = Selection(Labelling(labels, 0.0, 0.0, 0, 0), pairs, edge_verts, bs)
+        tex = build_texture(v, f, sel, views, lambda labs: ((k, imgs[k], imgs[k], project) for k in labs), p)
+        idx = np.concatenate([pt.texels for pt in tex.atlas.patches if pt.texels is not None])
+        return np.concatenate([pg.reshape(-1, 3) for pg in tex.atlas.pages])[idx].astype(float), tex.counts
+
+    ref, _ = texels({k: clean for k in range(1, 5)}, 1)
+    one, _ = texels(noisy, 1)
+    four, counts = texels(noisy, 4)
+    # texels projecting off the frame (the grid overfills it) keep the selected sample
+    assert counts["texels_blended"] > 0.95 * len(ref) and counts["views_blended_only"] == 3
+    e1, e4 = np.sqrt(((one - ref) ** 2).mean()), np.sqrt(((four - ref) ** 2).mean())
+    assert e1 > 10 and e4 < 0.6 * e1          # four independent samples: about half the noise

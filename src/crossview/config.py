@@ -210,6 +210,9 @@ class TextureConfig(_Section):
     adjustment_smoothness: float = Field(0.1, gt=0, description="global adjustment: weight of the in-patch smoothness")
     poisson_strip_px: int = Field(8, ge=2, le=256, description="width of the border strip of the local Poisson editing")
     max_face_edge_m: float | None = Field(4.0, gt=0, description="longer faces are split before texturing (None: never)")
+    blend_views: int = Field(4, ge=1, le=16, description="texels inside a face: weighted mean of this many consistent "
+                             "views (1: the selected view only, the base method)")
+    blend_min_fraction: float = Field(0.9, gt=0, le=1, description="an extra blended view sees this much of the face")
 
 
 class EvaluationConfig(_Section):

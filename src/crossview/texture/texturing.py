@@ -9,6 +9,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from crossview.texture import adjust, atlas
+from crossview.texture.blend import BlendSet, Blender, blend_sets
 from crossview.texture.export import TexturedModel, assemble
 from crossview.texture.selection import (UNLABELLED, Labelling, alpha_expansion, best_candidates, data_costs,
                                          face_adjacency, face_normals, photo_consistent)
@@ -31,6 +32,8 @@ class TextureParams:
     outlier_sigma: float = 30.0
     adjustment_smoothness: float = 0.1
     poisson_strip_px: int = 16
+    blend_views: int = 4
+    blend_min_fraction: float = 0.9
 
     @classmethod
     def from_config(cls, cfg) -> "TextureParams":
@@ -42,6 +45,7 @@ class Selection:
     labelling: Labelling
     pairs: np.ndarray
     edge_verts: np.ndarray
+    blend: BlendSet | None = None
     counts: dict = field(default_factory=dict)
 
 
@@ -66,6 +70,8 @@ def select_views(vertices: np.ndarray, faces: np.ndarray, cand: Candidates, kind
     pairs, edge_verts = face_adjacency(faces)
     lab = alpha_expansion(len(faces), c.face[best], c.view[best], cost[best], pairs, p.potts_weight)
     labelled = lab.labels >= 0
+    blend = blend_sets(c.face, c.view, cost, c.quality, c.fraction, lab.labels, is_ortho, p.blend_views,
+                       p.blend_min_fraction)
     counts = {
         "faces": int(len(faces)), "faces_seen": int(seen_any.sum()),
         "faces_candidate": int(len(np.unique(c.face))), "faces_textured": int(labelled.sum()),
@@ -77,8 +83,10 @@ def select_views(vertices: np.ndarray, faces: np.ndarray, cand: Candidates, kind
         "up_facing_from_ortho": float((is_ortho[lab.labels[up & labelled]]).mean()) if (up & labelled).any() else 0.0,
         "mrf_energy": lab.energy, "mrf_data_energy": lab.data_energy, "mrf_sweeps": lab.sweeps,
         "seam_edges": lab.seam_edges,
+        "blend_samples_planned": int(len(blend)),
+        "faces_blended": int(len(np.unique(blend.face))),
     }
-    return Selection(lab, pairs, edge_verts, counts)
+    return Selection(lab, pairs, edge_verts, blend, counts)
 
 
 @dataclass
@@ -115,11 +123,21 @@ def build_texture(vertices: np.ndarray, faces: np.ndarray, sel: Selection, views
     atlas.rasterize_charts(at, faces)
     lap("pack_raster")
     used = sorted({pt.label for pt in patches if pt.label != UNLABELLED})
-    for lab, img, raw, raw_project in images(used):
-        atlas.cut_charts(at, lab, img, raw, raw_project, vertices, faces)
-    lap("cut")
+    blender = Blender(at, faces, vertices, patch_of, sel.blend) if sel.blend is not None and len(sel.blend) else None
+    extra = blender.views() - set(used) if blender else set()
+    for lab, img, raw, raw_project in images(sorted(set(used) | extra)):
+        if lab in used:
+            atlas.cut_charts(at, lab, img, raw, raw_project, vertices, faces)
+        if blender:
+            blender.add_selected(lab)
+            blender.add(lab, raw, raw_project)
+    counts: dict = {"patches": len(patches), "views_used": len(used), "views_blended_only": len(extra)}
+    if blender:
+        counts["texels_blended"] = blender.write()
+        counts["blend_samples"] = blender.samples
+    lap("cut_blend")
     s = adjust.seam_samples(sel.pairs, sel.edge_verts, patch_of, labels, vertices)
-    counts: dict = {"patches": len(patches), "views_used": len(used), "seam_samples": int(len(s.xyz))}
+    counts["seam_samples"] = int(len(s.xyz))
     counts["seam_diff_before"] = adjust.seam_difference(at, views, s)
     counts["seam_texel_diff_before"] = adjust.seam_difference(at, views, s, per_texel=True)
     if p.global_adjustment and len(s.xyz):
