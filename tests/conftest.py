@@ -1,8 +1,11 @@
 from __future__ import annotations
 
 import os
+import signal
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -76,3 +79,51 @@ def synth_ws(tmp_path_factory):
     with Executor(None) as ex:
         summary = generate(root, "small", 0, ex)
     return root, summary
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    """A `dask scheduler` and two single-thread `dask worker` processes on 127.0.0.1:
+    (address, client, [scheduler, worker 0, worker 1] Popen)."""
+    port = free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    log = open(tmp_path / "dask.log", "w")
+    dask = str(Path(sys.executable).parent / "dask")
+    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                              stdout=log, stderr=log, start_new_session=True)]
+    for i in range(2):
+        procs.append(subprocess.Popen([dask, "worker", addr, "--nthreads", "1", "--nworkers", "1",
+                                       "--no-dashboard", "--name", f"w{i}", "--local-directory", str(tmp_path)],
+                                      stdout=log, stderr=log, start_new_session=True))
+    from dask.distributed import Client
+
+    client = None
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline:
+            try:
+                client = Client(addr, timeout="5s")
+                client.wait_for_workers(2, timeout=60)
+                break
+            except (OSError, TimeoutError):
+                time.sleep(0.5)
+        assert client is not None, (tmp_path / "dask.log").read_text()
+        yield addr, client, procs
+    finally:
+        if client is not None:
+            client.close()
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+        log.close()

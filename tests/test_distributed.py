@@ -3,63 +3,10 @@ work goes through them, and a worker killed mid-job does not lose the job."""
 import json
 import os
 import signal
-import socket
-import subprocess
-import sys
-import time
 from pathlib import Path
 
-import pytest
 
-from conftest import run_cli, write_rpc_tiff
-
-BIN = Path(sys.executable).parent
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture
-def cluster(tmp_path):
-    port = _free_port()
-    addr = f"tcp://127.0.0.1:{port}"
-    log = open(tmp_path / "dask.log", "w")
-    procs = [subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-dashboard"], stdout=log, stderr=log, start_new_session=True)]
-    for i in range(2):
-        procs.append(subprocess.Popen([str(BIN / "dask"), "worker", addr, "--nthreads", "1", "--nworkers", "1",
-                                       "--no-dashboard", "--name", f"w{i}", "--local-directory", str(tmp_path)],
-                                      stdout=log, stderr=log, start_new_session=True))
-    from dask.distributed import Client
-
-    client = None
-    try:
-        deadline = time.time() + 90
-        while time.time() < deadline:
-            try:
-                client = Client(addr, timeout="5s")
-                client.wait_for_workers(2, timeout=60)
-                break
-            except (OSError, TimeoutError):
-                time.sleep(0.5)
-        assert client is not None, (tmp_path / "dask.log").read_text()
-        yield addr, client, procs
-    finally:
-        if client is not None:
-            client.close()
-        for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-        log.close()
-
+from conftest import free_port, run_cli, write_rpc_tiff
 
 def test_cli_job_runs_on_the_cluster(tmp_path, cluster):
     addr, client, _ = cluster
@@ -133,5 +80,5 @@ def test_unreachable_scheduler_is_exit_2(tmp_path):
     d.mkdir(parents=True)
     write_rpc_tiff(d / "a.tif", size=64)
     write_rpc_tiff(d / "b.tif", size=64)
-    r = run_cli("check", tmp_path / "ws", "--scheduler", f"tcp://127.0.0.1:{_free_port()}")
+    r = run_cli("check", tmp_path / "ws", "--scheduler", f"tcp://127.0.0.1:{free_port()}")
     assert r.returncode == 2 and "scheduler" in r.stderr

@@ -16,7 +16,7 @@ def _box(r):
 
 
 def test_rectification_puts_matches_on_one_row_and_bounds_the_disparity():
-    from crossview.satellite.rectify import apply_affine, rectify_tile, virtual_correspondences
+    from crossview.satellite.rectify import apply_affine, rectify_tile
 
     a, b = _pair()
     lon, lat = _box(a)
@@ -143,7 +143,7 @@ def test_occlusion_behind_a_tower():
 def test_photo_consistency_keeps_the_height_the_images_agree_on():
     from scipy.ndimage import gaussian_filter
 
-    from crossview.geometry.geodesy import lonlat_to_utm, utm_to_lonlat
+    from crossview.geometry.geodesy import lonlat_to_utm
     from crossview.satellite.consistency import reject_inconsistent
     from crossview.satellite.grid import Grid
 

@@ -4,7 +4,6 @@ import os
 import shutil
 
 import numpy as np
-import pytest
 
 from conftest import make_rpc, run_cli, write_rpc_tiff
 

@@ -61,8 +61,6 @@ def test_far_camera_geometry_and_rpc_fit():
     p0, _ = cam.project(np.array([[0, 0, 20.0], [1.0, 0, 20.0]]))
     assert np.linalg.norm(p0[1] - p0[0]) == pytest.approx(1 / 0.4, rel=0.05)
     # a higher point moves away from the satellite azimuth... as RPC view angles say
-    from dataclasses import dataclass
-
     from crossview.synthetic.satellite_views import SatelliteView
 
     v = SatelliteView("v", cam, datetime(2020, 1, 1, tzinfo=timezone.utc), 30, 160, 20.0, 135.0, 0.4,
