@@ -135,3 +135,21 @@ def test_plane_sweep_depth_on_known_poses(corridor):
     d = np.min(np.abs(np.stack([X[:, 0] + 4, X[:, 0] - 4, X[:, 1] - 1.6, X[:, 1] + 4, X[:, 2] - 80], 1)), axis=1)
     assert np.median(d) < 0.08
     assert np.mean(d < 0.3) > 0.8
+
+
+def test_one_glitched_pose_does_not_make_the_next_frame_implausible():
+    """A local BA that moved one keyframe forward leaves a tiny last step; the next,
+    ordinary frame must still pass (on the small city this lost the track and split
+    the trajectory into two segments whose link scale was 20-500 % off)."""
+    from crossview.geometry.transforms import SE3
+    from crossview.ground.tracker import Tracker
+
+    tr = Tracker(K_SCENE, Config().ground)
+    at = lambda x: SE3(np.eye(3), -np.array([0.0, 0.0, x]))  # noqa: E731  (camera centre at z = x)
+    tr.steps = [0.33] * 8
+    # the numbers of the small city's frames 205-207: 205 moved 1.22 ahead, then 0.075, then 0.47
+    tr.last = [(205, at(68.54)), (206, at(68.615))]
+    assert tr._plausible(at(69.085), 207)
+    assert not tr._plausible(at(74.0), 207)                  # a real jump still is not
+    tr.steps = []
+    assert not tr._plausible(at(69.085), 207)                # what the last step alone said

@@ -76,7 +76,7 @@ def adjust(smap: SlamMap, K: Intrinsics, variable: list[int], *, fixed: list[int
     options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, _LOSS[loss])
     options.ceres.loss_function_scale = loss_scale_px
     options.ceres.solver_options.max_num_iterations = max_iterations
-    options.ceres.solver_options.num_threads = 2
+    options.ceres.solver_options.num_threads = 1
     ba = pycolmap.create_default_bundle_adjuster(options, config, rec)
     summary = ba.solve()
 

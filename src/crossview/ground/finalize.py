@@ -53,17 +53,25 @@ def segment_poses(seg: Segment, K: Intrinsics, max_px: float = 4.0, min_matches:
 
 
 def link_transform(prev: Segment, seg: Segment) -> Sim3 | None:
-    """Sim3 from `seg`'s map frame into `prev`'s, from the bridged poses of seg's
-    first two keyframes (scale: the dead-reckoned distance between them)."""
+    """Sim3 from `seg`'s map frame into `prev`'s, from the dead-reckoned poses of seg's
+    first keyframe and of its last keyframe the dead reckoning reached (scale: the
+    distances between the two, dead-reckoned and in seg's map)."""
     L = seg.link
     if L is None or prev.anchor_kf < 0 or len(seg.smap.keyframes) < 2:
         return None
-    Pa, Pb = seg.smap.keyframes[0].pose, seg.smap.keyframes[1].pose
+    kfs = seg.smap.keyframes
+    poses = L["poses"]
+    if kfs[0].frame not in poses:
+        return None
+    far = [k for k in kfs[1:] if k.frame in poses]
+    if not far:
+        return None
+    Pa, Pb = kfs[0].pose, far[-1].pose
+    A, B = poses[kfs[0].frame], poses[far[-1].frame]
     d_new = np.linalg.norm(Pb.center - Pa.center)
-    d_old = np.linalg.norm(L["B"].center - L["A"].center)
+    d_old = np.linalg.norm(B.center - A.center)
     if d_new <= 0 or d_old <= 0:
         return None
-    A = L["A"]
     to_anchor = Sim3(A.R.T, A.center, d_old / d_new)
     anchor_to_old = prev.smap.keyframes[prev.anchor_kf].pose.inverse()
     return Sim3.compose(anchor_to_old, Sim3.compose(to_anchor, Pa))

@@ -27,6 +27,9 @@ from crossview.ground import bundle, features, twoview
 from crossview.ground.slam_map import FrameTrack, Keyframe, SlamMap
 
 log = logging.getLogger("crossview.ground")
+BRIDGE_SPEED_FRAMES = 10    # dead reckoning keeps the velocity of the last this many frames
+PLAUSIBLE_STEPS = 10        # the plausible jump of a frame scales with the median step of this many
+LINK_FRAMES = 15            # dead reckoning into a new segment: the baseline of its link scale
 MAX_TURN_DEG = 30.0         # per frame: the synthetic drive turns corners at ~16 deg per frame
 
 
@@ -68,6 +71,7 @@ class Tracker:
         self.ref: _Obs | None = None          # init reference
         self.pending: list[_Obs] = []         # frames between the reference and the init frame
         self.last: list[tuple[int, SE3]] = []  # (frame, pose) of the last two tracked frames
+        self.steps: list[float] = []           # per-frame camera steps of the recent tracked frames
         self.ref_kf_tracked = 0
         self.since_kf = 0
         self.kfs_since_full = 0
@@ -86,11 +90,20 @@ class Tracker:
         if seg is None or len(self.last) < 2 or len(seg.smap.keyframes) < 2:
             self.bridge = None
             return
-        kf = len(seg.smap.keyframes) - 1
-        P = seg.smap.keyframes[kf].pose
+        kfs = seg.smap.keyframes
+        kf = len(kfs) - 1
+        P = kfs[kf].pose
         (f1, p1), (f2, p2) = self.last[-2], self.last[-1]
         q1, q2 = p1.compose(P.inverse()), p2.compose(P.inverse())       # cam_from_anchor
         v = (q2.center - q1.center) / max(1, f2 - f1)
+        # The velocity over the keyframes of the last BRIDGE_SPEED_FRAMES: the last two
+        # frame poses are the ones tracking was failing on, and a speed from them put the
+        # next segment's scale off by 5-9x on the small city (it sets the link scale).
+        j = kf
+        while j > 0 and kfs[kf].frame - kfs[j].frame < BRIDGE_SPEED_FRAMES:
+            j -= 1
+        if kfs[kf].frame > kfs[j].frame:
+            v = P.R @ (P.center - kfs[j].pose.center) / (kfs[kf].frame - kfs[j].frame)   # anchor frame
         seg.anchor_kf = kf
         self.bridge = {"seg": seg, "R": q2.R, "C": q2.center, "v_cam": q2.R @ v, "frame": f2, "poses": {}}
 
@@ -109,21 +122,24 @@ class Tracker:
         br.update(R=R, C=C, last_frame=obs.frame)
         pose = SE3(R, -R @ C)
         br["poses"][obs.frame] = pose
-        br["seg"].bridged.append((obs.frame, obs.time, pose))
+        if "linked" not in br:          # after the link the frames are the new segment's
+            br["seg"].bridged.append((obs.frame, obs.time, pose))
 
     def _link(self, seg: Segment, frame_a: int, frame_b: int) -> None:
-        """The new segment's frames a (first keyframe) and b (second) have bridged poses
-        in the previous segment's anchor frame: that places the new map (scale from the
-        dead-reckoned distance a -> b)."""
+        """The new segment's first frames have bridged poses in the previous segment's
+        anchor frame: that places the new map. Dead reckoning goes on for LINK_FRAMES
+        frames more, so the scale comes from the distance from frame a to the new
+        segment's last keyframe among them (`finalize.link_transform`), not from the one
+        or two frames between its first two keyframes."""
         br = self.bridge
-        self.bridge = None
         if br is None or frame_a not in br["poses"] or frame_b not in br["poses"]:
+            self.bridge = None
             return
-        A, B = br["poses"][frame_a], br["poses"][frame_b]
         seg.link = {"prev": self.segments.index(br["seg"]), "frame_a": frame_a, "frame_b": frame_b,
-                    "A": A, "B": B}
+                    "poses": br["poses"]}
         # the bridged frames from a on belong to the new segment
         br["seg"].bridged = [x for x in br["seg"].bridged if x[0] < frame_a]
+        br["linked"] = frame_a + LINK_FRAMES
 
     def feed(self, frame: int, time: float, gray: np.ndarray, bgr: np.ndarray) -> str:
         kp, desc = self.extract(gray)
@@ -241,6 +257,11 @@ class Tracker:
 
     def _track(self, obs: _Obs) -> str:
         smap = self.seg.smap
+        if self.bridge is not None and "linked" in self.bridge:
+            if obs.frame <= self.bridge["linked"]:
+                self._bridge_step(obs)
+            else:
+                self.bridge = None
         pred = self._predict(obs.frame)
         rot = self._rotation_prior(obs)
         if rot is not None and _angle_deg(rot.R @ self.last[-1][1].R.T) > self.cfg.sharp_turn_deg:
@@ -301,6 +322,8 @@ class Tracker:
         else:
             self._record(obs, pose, len(smap.keyframes) - 1, False, pids, obs.kp[rows])
             status = "tracked"
+        f_prev, p_prev = self.last[-1]
+        self.steps = (self.steps + [np.linalg.norm(pose.center - p_prev.center) / max(1, obs.frame - f_prev)])[-PLAUSIBLE_STEPS:]
         self.last = [self.last[-1], (obs.frame, pose)]
         return status
 
@@ -332,6 +355,9 @@ class Tracker:
         dR = pose.R @ p2.R.T
         ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
         step = np.linalg.norm(p2.center - p1.center) / max(1, f2 - f1)
+        if len(self.steps) >= 3:
+            # one keyframe pose moved by its local BA must not make the next frames implausible
+            step = max(step, float(np.median(self.steps)))
         jump = np.linalg.norm(pose.center - p2.center)
         return ang <= MAX_TURN_DEG * gap and jump <= max(4 * step, 1e-9) * gap + 0.5 * step * gap
 
@@ -454,7 +480,7 @@ class Tracker:
 
     def _close_segment(self) -> None:
         seg = self.seg
-        self.seg, self.ref, self.pending, self.last = None, None, [], []
+        self.seg, self.ref, self.pending, self.last, self.steps = None, None, [], [], []
         if seg is None:
             return
         if len(seg.smap.keyframes) >= 3:
