@@ -69,25 +69,31 @@ class VerticalFit:
 
 def vertical_offsets(ground_xyz: np.ndarray, point_camera: np.ndarray, camera_s: np.ndarray,
                      sampler: TerrainSampler, query_s: np.ndarray, sigma_m: float,
-                     min_points: int = 20) -> VerticalFit:
+                     min_points: int = 20, bin_m: float = 2.0) -> VerticalFit:
     """ground_xyz: ground-plane points already placed in map xy (heights in any datum);
-    point_camera: the camera row (index into camera_s) of each point. Raises ValueError
-    when no camera has enough points on terrain (no overlap with the DSM)."""
+    point_camera: the camera row (index into camera_s) of each point. Medians of the
+    height difference are taken over the points of the cameras in each `bin_m` of arc
+    length (a camera every few decimetres rarely has `min_points` terrain points of
+    its own in a sparse dense cloud). Raises ValueError when no bin has enough points
+    on terrain (no overlap with the DSM)."""
     dz = sampler(ground_xyz[:, :2]) - ground_xyz[:, 2]
     ok = np.isfinite(dz)
-    cam = np.asarray(point_camera, np.int64)[ok]
+    ps = np.asarray(camera_s, np.float64)[np.asarray(point_camera, np.int64)[ok]]
     dz = dz[ok]
-    order = np.argsort(cam, kind="stable")
-    cam, dz = cam[order], dz[order]
-    uniq, start, count = np.unique(cam, return_index=True, return_counts=True)
+    key = np.floor(ps / bin_m).astype(np.int64) if bin_m > 0 else np.asarray(point_camera, np.int64)[ok]
+    order = np.argsort(key, kind="stable")
+    key, dz, ps = key[order], dz[order], ps[order]
+    uniq, start, count = np.unique(key, return_index=True, return_counts=True)
     med, s, mass = [], [], []
-    for c, a, n in zip(uniq, start, count):
+    for a, n in zip(start, count):
         if n >= min_points:
             med.append(float(np.median(dz[a:a + n])))
-            s.append(float(camera_s[c]))
+            s.append(float(np.mean(ps[a:a + n])))
             mass.append(float(n))
     if not med:
-        raise ValueError("no ground points over the DSM terrain: no vertical overlap")
+        raise ValueError(f"no ground points over the DSM terrain: no vertical overlap "
+                         f"({int(ok.sum())} of {len(ok)} ground points on terrain cells, fewer than "
+                         f"{min_points} in every {bin_m:g} m of the path)")
     med, s, mass = np.array(med), np.array(s), np.array(mass)
     # Whole-camera outliers (a camera seeing mostly a car park's roof) go before the
     # final smoothing: residuals against a first smooth pass, robust scale.
