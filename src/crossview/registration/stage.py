@@ -23,7 +23,7 @@ from crossview.registration import local_search as ls
 from crossview.registration import overview_buildings as ob
 from crossview.registration.trajectory_warp import (PathWarp, arc_length, consistent_anchors, fit_smooth_warp,
                                                     nearest_arc)
-from crossview.registration.vertical import terrain_sampler, vertical_offsets
+from crossview.registration.vertical import interpolated_terrain, terrain_sampler, vertical_offsets
 
 MIN_GROUND_POINTS = 1000
 
@@ -410,10 +410,16 @@ def run(ctx) -> None:
         g_idx = np.flatnonzero(is_ground & (np.abs(hag) < 0.3))
         g_map, _ = _apply_per_frame(q[g_idx], None, point_frame[g_idx], flat)
         sampler = terrain_sampler(inp.dsm, inp.transform, over.tophat, cfg.terrain_max_tophat_m, over.labels)
+        rep.counts["vertical_reference"] = "terrain cells"
         try:
             vfit = vertical_offsets(g_map, point_frame[g_idx], path_s, sampler, path_s, cfg.blend_sigma_m)
         except ValueError as e:
-            raise InputError(f"{e}", ws.satellite("dsm.tif")) from None
+            dtm = interpolated_terrain(sampler)
+            if dtm is None:
+                raise InputError(f"{e}", ws.satellite("dsm.tif")) from None
+            log.warning("%s; heights from a DTM interpolated from the DSM's terrain cells instead", e)
+            vfit = vertical_offsets(g_map, point_frame[g_idx], path_s, dtm, path_s, cfg.blend_sigma_m)
+            rep.counts["vertical_reference"] = "interpolated terrain"
         frame_sim3 = [T.to_sim3(float(dz)).compose(lf.sim3()) for T, dz in zip(frame_sim2, vfit.offset)]
     rep.counts["terrain_points"] = vfit.points_used
 

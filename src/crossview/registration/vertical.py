@@ -59,6 +59,26 @@ def terrain_sampler(dsm: np.ndarray, transform, tophat: np.ndarray, max_tophat_m
     return TerrainSampler(z, ok, transform)
 
 
+def interpolated_terrain(sampler: TerrainSampler, min_cells: int = 50) -> TerrainSampler | None:
+    """A DTM over the whole grid from the terrain cells (linear inside their hull,
+    nearest outside): the fallback when the streets the ground cloud sees are holes
+    of the satellite DSM (occluded between buildings in every view) and the terrain
+    cells lie elsewhere. None when there are too few terrain cells."""
+    from scipy.interpolate import griddata
+
+    r, c = np.nonzero(sampler.terrain)
+    if len(r) < min_cells:
+        return None
+    step = max(1, len(r) // 20000)            # a thinned set is enough for a smooth DTM
+    r, c = r[::step], c[::step]
+    v = sampler.dsm[r, c]
+    rr, cc = np.mgrid[0:sampler.dsm.shape[0], 0:sampler.dsm.shape[1]]
+    dtm = griddata((r, c), v, (rr, cc), method="linear")
+    near = griddata((r, c), v, (rr, cc), method="nearest")
+    dtm = np.where(np.isfinite(dtm), dtm, near)
+    return TerrainSampler(dtm, np.ones(dtm.shape, bool), sampler.transform)
+
+
 @dataclass(frozen=True)
 class VerticalFit:
     offset: np.ndarray        # (q,) metres to add to the heights at each query arc length
