@@ -19,7 +19,7 @@ from crossview.errors import InputError
 from crossview.executor import Executor
 from crossview.synthetic.ground_video import Exposure, VideoSpec, pixel_rays, render_frame, to_bgr8, vignetting
 from crossview.synthetic.render import Lighting, sun_direction
-from crossview.synthetic.satellite_views import MS_FACTOR, SatelliteView, plan_views, render_view_rows
+from crossview.synthetic.satellite_views import SatelliteView, plan_views, render_view_rows
 from crossview.synthetic.world import SITE_LAT, SITE_LON, get_layout, scene_bounds, site_frame, world_for
 from crossview.workspace import Workspace
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from affine import Affine
 
 from crossview.executor import Executor
 from crossview.geometry.pinhole import Intrinsics, PinholeCamera
