@@ -93,17 +93,16 @@ class Tracker:
         kfs = seg.smap.keyframes
         kf = len(kfs) - 1
         P = kfs[kf].pose
-        (f1, p1), (f2, p2) = self.last[-2], self.last[-1]
-        q1, q2 = p1.compose(P.inverse()), p2.compose(P.inverse())       # cam_from_anchor
-        v = (q2.center - q1.center) / max(1, f2 - f1)
-        # The velocity over the keyframes of the last BRIDGE_SPEED_FRAMES: the last two
-        # frame poses are the ones tracking was failing on, and a speed from them put the
-        # next segment's scale off by 5-9x on the small city (it sets the link scale).
-        j = kf
+        f2, p2 = self.last[-1]
+        q2 = p2.compose(P.inverse())                                      # cam_from_anchor
+        # The velocity over the keyframes of the last BRIDGE_SPEED_FRAMES (at least the
+        # last two keyframes), in the anchor frame: the last two frame poses are the ones
+        # tracking was failing on, and a speed from them put the next segment's scale off
+        # by 5-9x on the small city (it sets the link scale).
+        j = kf - 1
         while j > 0 and kfs[kf].frame - kfs[j].frame < BRIDGE_SPEED_FRAMES:
             j -= 1
-        if kfs[kf].frame > kfs[j].frame:
-            v = P.R @ (P.center - kfs[j].pose.center) / (kfs[kf].frame - kfs[j].frame)   # anchor frame
+        v = P.R @ (P.center - kfs[j].pose.center) / max(1, kfs[kf].frame - kfs[j].frame)
         seg.anchor_kf = kf
         self.bridge = {"seg": seg, "R": q2.R, "C": q2.center, "v_cam": q2.R @ v, "frame": f2, "poses": {}}
 
@@ -135,8 +134,7 @@ class Tracker:
         if br is None or frame_a not in br["poses"] or frame_b not in br["poses"]:
             self.bridge = None
             return
-        seg.link = {"prev": self.segments.index(br["seg"]), "frame_a": frame_a, "frame_b": frame_b,
-                    "poses": br["poses"]}
+        seg.link = {"prev": self.segments.index(br["seg"]), "poses": br["poses"]}
         # the bridged frames from a on belong to the new segment
         br["seg"].bridged = [x for x in br["seg"].bridged if x[0] < frame_a]
         br["linked"] = frame_a + LINK_FRAMES

@@ -74,8 +74,8 @@ def interpolated_terrain(sampler: TerrainSampler, min_cells: int = 50) -> Terrai
     v = sampler.dsm[r, c]
     rr, cc = np.mgrid[0:sampler.dsm.shape[0], 0:sampler.dsm.shape[1]]
     dtm = griddata((r, c), v, (rr, cc), method="linear")
-    near = griddata((r, c), v, (rr, cc), method="nearest")
-    dtm = np.where(np.isfinite(dtm), dtm, near)
+    out = ~np.isfinite(dtm)                   # outside the terrain cells' hull: nearest
+    dtm[out] = griddata((r, c), v, (rr[out], cc[out]), method="nearest")
     return TerrainSampler(dtm, np.ones(dtm.shape, bool), sampler.transform)
 
 
@@ -103,7 +103,7 @@ def vertical_offsets(ground_xyz: np.ndarray, point_camera: np.ndarray, camera_s:
     key = np.floor(ps / bin_m).astype(np.int64) if bin_m > 0 else np.asarray(point_camera, np.int64)[ok]
     order = np.argsort(key, kind="stable")
     key, dz, ps = key[order], dz[order], ps[order]
-    uniq, start, count = np.unique(key, return_index=True, return_counts=True)
+    _, start, count = np.unique(key, return_index=True, return_counts=True)
     med, s, mass = [], [], []
     for a, n in zip(start, count):
         if n >= min_points:

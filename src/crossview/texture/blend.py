@@ -79,36 +79,34 @@ class Blender:
         self.acc: dict[int, np.ndarray] = {}
         self.wsum: dict[int, np.ndarray] = {}
         self.mask: dict[int, np.ndarray] = {}
+        self.local: dict[int, np.ndarray] = {}          # patch-local face of each blended texel
+        self.of_label: dict[int, list[int]] = {}        # blended patches of each selected view
         for k in np.unique(patch_of[bs.face]) if len(bs) else []:
-            p = at.patches[int(k)]
+            k = int(k)
+            p = at.patches[k]
             if p.texels is None or not len(p.texels):
                 continue
             m = blended[p.faces[p.texel_face]]
             if m.any():
-                self.mask[int(k)] = m
-                self.acc[int(k)] = np.zeros((int(m.sum()), 3), np.float32)
-                self.wsum[int(k)] = np.zeros(int(m.sum()), np.float32)
+                self.mask[k] = m
+                self.local[k] = p.local_faces(faces)[p.texel_face[m]]
+                self.acc[k] = np.zeros((int(m.sum()), 3), np.float32)
+                self.wsum[k] = np.zeros(int(m.sum()), np.float32)
+                self.of_label.setdefault(p.label, []).append(k)
         self.samples = 0
 
     def views(self) -> set[int]:
         return set(np.unique(self.bs.view).tolist()) if len(self.bs) else set()
 
-    def _points(self, k: int, sub: np.ndarray | None = None) -> np.ndarray:
+    def _points(self, k: int, sub: np.ndarray) -> np.ndarray:
         p = self.at.patches[k]
-        m = self.mask[k]
-        lf = p.local_faces(self.faces)[p.texel_face[m]]
-        bary = p.texel_bary[m]
-        if sub is not None:
-            lf, bary = lf[sub], bary[sub]
-        tri = self.vertices[p.verts][lf]
-        return np.einsum("nk,nkc->nc", bary, tri)
+        tri = self.vertices[p.verts][self.local[k][sub]]
+        return np.einsum("nk,nkc->nc", p.texel_bary[self.mask[k]][sub], tri)
 
     def add_selected(self, label: int) -> None:
         """The selected view's samples, read back from the pages `cut_charts` filled."""
-        for k in self.mask:
+        for k in self.of_label.get(label, []):
             p = self.at.patches[k]
-            if p.label != label:
-                continue
             page = self.at.pages[p.page].reshape(-1, 3)
             self.acc[k] += page[p.texels[self.mask[k]]].astype(np.float32)
             self.wsum[k] += 1.0
