@@ -48,7 +48,7 @@ class SgmConfig(_Section):
     p2_gamma: float = Field(6.0, ge=0, description="P2 shrinks across edges: P2 * g / (g + |dI|) on 0..255; 0 = fixed P2")
     subpixel_method: Literal["parabola", "equiangular"] = "equiangular"
     level_margin_px: float = Field(3.0, ge=0, description="+- search margin around the upsampled coarser disparity")
-    speckle_size_px: int = Field(400, ge=0, description="max area of a removed disparity speckle (full resolution)")
+    speckle_size_px: int = Field(50, ge=0, description="max area of a removed disparity speckle (full resolution); small, so tree crowns survive")
     speckle_diff_px: float = Field(1.0, gt=0, description="max disparity step inside one speckle region")
 
 
