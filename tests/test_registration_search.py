@@ -76,6 +76,29 @@ def test_local_search_rejects_a_segment_far_from_any_boundary():
     assert len(hyp) == 0
 
 
+def test_gps_prior_confines_an_ambiguous_wall_to_where_the_fix_puts_it():
+    """One straight wall fits the side of any building at many rotations; a position
+    fix within a few metres leaves only the hypotheses near it."""
+    o, dm = _map()
+    truth = Sim2(1.0, np.radians(20.0), np.array([X0 + 40.0, Y0 - 45.0]))
+    wall = _facade(RECTS[0], "s")[10:50]                   # 20 m of the south wall of RECTS[0]
+    ground = truth.inverse()(wall)
+    c = ground.mean(0)[None]
+    kw = dict(rotation_step_deg=3.0, group_size=10, radius_m=50.0, max_mean_error_m=1.0)
+    free, free_stats = ls.search([ground], c, dm, o.bboxes, **kw)
+    prior = ls.SearchPrior(truth(c) + np.array([[3.0, -2.0]]), truth.theta + np.radians(4.0), 8.0, np.radians(10.0))
+    near, near_stats = ls.search([ground], c, dm, o.bboxes, prior=prior, **kw)
+    far = np.linalg.norm(free.t - truth(c), axis=1) > 10.0
+    assert far.any()                                       # without the fix: other walls fit too
+    assert 0 < len(near) and near_stats.evaluated < free_stats.evaluated / 5
+    assert (np.linalg.norm(near.t - prior.centroids, axis=1) <= 8.0).all()
+    turn = np.abs((near.theta - prior.theta + np.pi) % (2 * np.pi) - np.pi)
+    assert (turn <= np.radians(10.0) + np.radians(1.5)).all()
+    best = int(np.argmin(near.radius_error_m))
+    T = ls.refine_sim2(ground, near.transform(best), dm)
+    assert np.abs(T(ground) - wall)[:, 1].max() < 0.3     # on the wall (it may slide along it)
+
+
 def _labels_for(truths, extra):
     th = [t.theta for t in truths] + [t.theta for t in extra]
     b = [t.t for t in truths] + [t.t for t in extra]

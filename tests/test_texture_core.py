@@ -72,6 +72,21 @@ def test_visibility_depth_test_backface_and_ortho():
     assert set(np.unique(ido[ido >= 0]).tolist()) >= set(range(len(f))) - set()
 
 
+def test_a_face_reaching_behind_the_camera_is_no_candidate_of_that_view():
+    """A long ground triangle running from in front of the camera to behind it is hit
+    by rays, but its projection is unbounded: cutting a chart for it once asked for a
+    474 GiB crop (the small city's real chain)."""
+    v = np.array([[-1.0, 2.5, 0.0], [1.0, 2.5, 0.0], [0.0, -30.0, 0.0],      # reaches behind
+                  [-1.0, 3.0, 0.0], [1.0, 3.0, 0.0], [0.0, 5.0, 0.0]])       # wholly in front
+    f = np.array([[0, 2, 1], [3, 4, 5]])                                      # both facing up
+    cam = ground_view("c", K, look_at([0.0, 0.0, 1.0], [0.0, 4.0, 0.0]))
+    ids = first_hits(RayCaster(v, f), cam)
+    assert {0, 1} <= set(np.unique(ids[ids >= 0]).tolist())
+    img = _checker(K.height, K.width)
+    obs = observe(0, ids, img, gradient_magnitude(img), None, cam, v, f)
+    assert obs.faces.tolist() == [1]
+
+
 def _checker(h, w, period=4):
     y, x = np.mgrid[0:h, 0:w]
     c = (((x // period) + (y // period)) % 2 * 160 + 40).astype(np.uint8)

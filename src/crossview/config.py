@@ -99,7 +99,9 @@ class DenseGroundConfig(_Section):
     max_image_size: int = Field(960, ge=64)
     consistency_views: int = Field(2, ge=1, description="views that must agree for a depth to be kept")
     consistency_rel_depth: float = Field(0.01, gt=0, lt=1)
-    downscale: int = Field(2, ge=1, le=8, description="depth maps on images reduced by this factor")
+    downscale: int | None = Field(None, ge=1, le=8, description="depth maps on images reduced by this factor; "
+                                  "default: the largest that keeps min_depth_image_px on the long side")
+    min_depth_image_px: int = Field(480, ge=64, description="long side of the depth maps when downscale is unset")
     keyframe_step: int = Field(2, ge=1, description="a depth map for every n-th keyframe")
     planes: int = Field(48, ge=8, le=512, description="plane-sweep depth hypotheses")
 
@@ -142,6 +144,12 @@ class RegistrationConfig(_Section):
     group_size: int = Field(10, ge=1, description="seed 3.3.2: c")
     radius_fraction: float = Field(0.1, gt=0, le=1, description="seed 3.3.2: 1/10 of the trajectory")
     max_mean_error_m: float = Field(2.0, gt=0, description="seed 3.3.2: 2 m")
+    min_matched_segments: int = Field(3, ge=1, description="fewer matched façade segments do not fix the "
+                                      "registration: with GPS, the GPS track refined by ICP is used instead")
+    gps_search_radius_m: float = Field(15.0, gt=0, description="with gps.csv: a segment is searched only this "
+                                       "close to where the GPS track puts it (fix error + drift)")
+    gps_max_rotation_deg: float = Field(10.0, gt=0, le=180, description="with gps.csv: rotations searched "
+                                        "around the GPS track's heading")
     k_adjacent: int = Field(3, ge=1, description="Eq. 2: k adjacent segments")
     d_th_m: float = Field(1.0, gt=0, description="Eq. 2: d_th")
     theta_th_deg: float = Field(10.0, gt=0, description="Eq. 3: 10 deg")

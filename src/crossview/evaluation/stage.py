@@ -140,8 +140,13 @@ def evaluate_ground(ws: Workspace) -> dict:
     return out
 
 
-def evaluate_registration(ws: Workspace) -> dict:
-    """Camera centres of the registered trajectory (UTM) against the truth, no alignment."""
+def evaluate_registration(ws: Workspace, satellite_offset_m=None) -> dict:
+    """Camera centres of the registered trajectory (UTM) against the truth, no alignment.
+
+    The ground cloud is registered to the satellite model, which itself sits off the
+    truth by its RPCs' common pointing error (`evaluate_satellite`'s offset, metres
+    east, north, up). `*_in_dsm_frame_m` removes that offset: the registration's own
+    error, what a user with ground control on the DSM would see."""
     from crossview.geometry.geodesy import LocalFrame
     from crossview.io.trajectory import read_tum
 
@@ -157,12 +162,15 @@ def evaluate_registration(ws: Workspace) -> dict:
             t_est, P_est = read_tum(p)
             i, j = _associate(t_est, t_ref)
             if len(i):
-                d = np.linalg.norm(np.array([P_est[k].t for k in i]) - c_ref[j], axis=1)
-                out[key] = float(np.sqrt(np.mean(d ** 2)))
+                diff = np.array([P_est[k].t for k in i]) - c_ref[j]
+                out[key] = float(np.sqrt(np.mean(np.sum(diff ** 2, axis=1))))
+                if satellite_offset_m is not None:
+                    d = diff - np.asarray(satellite_offset_m, np.float64)
+                    out[key.replace("_m", "_in_dsm_frame_m")] = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
     rep = ws.report_path("register")
     if rep.exists():
         counts = json.loads(rep.read_text()).get("counts", {})
-        for k in ("segments_matched", "segments_total", "segments_correct"):
+        for k in ("segments_matched", "segments_total", "segments_correct", "method"):
             if k in counts:
                 out[k] = counts[k]
     return out
@@ -313,7 +321,8 @@ def evaluate_workspace(ws: Workspace, cfg: Config, only: tuple[str, ...] | None 
     truth = _truth_dsm(ws)
     metrics: dict = {}
     parts = (("satellite", lambda: evaluate_satellite(ws, truth)), ("ground", lambda: evaluate_ground(ws)),
-             ("register", lambda: evaluate_registration(ws)), ("mesh", lambda: evaluate_mesh(ws, cfg)),
+             ("register", lambda: evaluate_registration(ws, metrics.get("satellite", {}).get("dsm_offset_m"))),
+             ("mesh", lambda: evaluate_mesh(ws, cfg)),
              ("texture", lambda: evaluate_texture(ws)))
     for stage, fn in parts:
         if want(stage):

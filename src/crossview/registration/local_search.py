@@ -243,11 +243,26 @@ def _coarse_costs(P: np.ndarray, thetas: np.ndarray, coarse: np.ndarray, cell: f
     return out / max(len(P), 1)
 
 
+@dataclass(frozen=True)
+class SearchPrior:
+    """Where a position fix (GPS) puts the segments: hypotheses farther than radius_m
+    from `centroids` (S, 2, map) or turned more than max_rotation from `theta` are not
+    searched. Without it every over-view building at every rotation is a candidate,
+    which a handful of ground walls cannot disambiguate."""
+
+    centroids: np.ndarray
+    theta: float
+    radius_m: float
+    max_rotation: float
+
+
 def search(segments: list[np.ndarray], centroids: np.ndarray, dm: DistanceMap, target_bboxes: np.ndarray, *,
            rotation_step_deg: float, group_size: int, radius_m: float, max_mean_error_m: float,
            coarse_cell_m: float = 1.0, truncate_m: float = 5.0, window_margin_m: float = 5.0,
-           refine_iters: int = 5, max_per_segment: int = 24) -> tuple[Hypotheses, SearchStats]:
-    """All ground segments against all over-view segments at every rotation.
+           refine_iters: int = 5, max_per_segment: int = 24,
+           prior: SearchPrior | None = None) -> tuple[Hypotheses, SearchStats]:
+    """All ground segments against all over-view segments at every rotation (or, with
+    a prior, those near where it puts each segment).
 
     segments: boundary points (levelled metric frame) per ground segment; centroids
     their centroids; target_bboxes (M, 4) the over-view segments' map bboxes."""
@@ -255,6 +270,9 @@ def search(segments: list[np.ndarray], centroids: np.ndarray, dm: DistanceMap, t
 
     t0 = time.perf_counter()
     thetas = np.radians(np.arange(0.0, 360.0, rotation_step_deg))
+    if prior is not None:
+        turn = np.abs((thetas - prior.theta + np.pi) % (2 * np.pi) - np.pi)
+        thetas = thetas[turn <= prior.max_rotation + np.radians(rotation_step_deg) / 2]
     n_rot = len(thetas)
     trunc_dist = np.minimum(dm.dist, truncate_m)
     f = max(1, int(round(coarse_cell_m / dm.gsd)))
@@ -275,10 +293,22 @@ def search(segments: list[np.ndarray], centroids: np.ndarray, dm: DistanceMap, t
         starts, tgt, th_idx = [], [], []
         Hr, Wr = costs.shape[1:]
         for j, (bx0, by0, bx1, by1) in enumerate(target_bboxes):
+            if prior is not None:
+                px, py = prior.centroids[i]
+                gap = np.hypot(max(bx0 - px, 0.0, px - bx1), max(by0 - py, 0.0, py - by1))
+                if gap > prior.radius_m + window_margin_m:
+                    continue
             c_lo = int(np.floor((bx0 - window_margin_m - dm.x0) / cell)) - off
             c_hi = int(np.ceil((bx1 + window_margin_m - dm.x0) / cell)) - off
             r_lo = int(np.floor((by0 - window_margin_m - dm.y0) / cell)) - off
             r_hi = int(np.ceil((by1 + window_margin_m - dm.y0) / cell)) - off
+            if prior is not None:
+                # the window's best start must be one the fix allows: a wall fits both
+                # sides of a building, and the far side would win as often as not
+                c_lo = max(c_lo, int(np.floor((px - prior.radius_m - dm.x0) / cell)) - off)
+                c_hi = min(c_hi, int(np.ceil((px + prior.radius_m - dm.x0) / cell)) - off)
+                r_lo = max(r_lo, int(np.floor((py - prior.radius_m - dm.y0) / cell)) - off)
+                r_hi = min(r_hi, int(np.ceil((py + prior.radius_m - dm.y0) / cell)) - off)
             c_lo, r_lo = max(c_lo, 0), max(r_lo, 0)
             c_hi, r_hi = min(c_hi, Wr - 1), min(r_hi, Hr - 1)
             if c_lo > c_hi or r_lo > r_hi:
@@ -304,6 +334,8 @@ def search(segments: list[np.ndarray], centroids: np.ndarray, dm: DistanceMap, t
         rerr = _score(np.ascontiguousarray(all_pts[near]), th_a, T, cen, dm.dist, dm.x0, dm.y0, dm.gsd,
                       float(truncate_m))
         ok = (rerr <= max_mean_error_m) & (err <= max_mean_error_m)
+        if prior is not None:
+            ok &= np.linalg.norm(T - prior.centroids[i], axis=1) <= prior.radius_m
         keep = _distinct(th_a[ok], T[ok], rerr[ok], max_per_segment, np.radians(rotation_step_deg) * 1.5, 1.0)
         sel = np.flatnonzero(ok)[keep]
         for k in sel:

@@ -6,6 +6,12 @@ per-segment Sim2 ─► consistent anchors ─► every segment re-fitted from t
 dropped again ─► smooth per-camera warp (least squares in arc length, polished on the
 distance map) ─► vertical offset on terrain ─► cameras, dense points (via the camera that
 saw each first) ─► pose-prior BA ─► fusion; ICP from the same coarse start beside it.
+
+With gps.csv the local search is confined to `gps_search_radius_m` and
+`gps_max_rotation_deg` around where the GPS track puts each segment: the seed's
+search needs no position, but it also needs many segments to be unambiguous, and a
+short drive past a few walls gives it two (the small city: 82 m off without the
+fix, the walls slid onto other buildings).
 """
 from __future__ import annotations
 
@@ -319,9 +325,15 @@ def run(ctx) -> None:
     boundaries = [seg.boundary(k) for k in range(seg.count)]
 
     with rep.phase("local_search"):
+        prior = None
+        if gps_sim is not None:
+            S = umeyama_2d(cq[:, :2], gps_sim.apply(centres)[:, :2], with_scale=True)
+            prior = ls.SearchPrior(S(seg.centroids), S.theta, cfg.gps_search_radius_m,
+                                   np.radians(cfg.gps_max_rotation_deg))
+            rep.counts["search_prior"] = "gps"
         hyp, stats = ls.search(boundaries, seg.centroids, dm, over.bboxes, rotation_step_deg=cfg.rotation_step_deg,
                                group_size=cfg.group_size, radius_m=cfg.radius_fraction * path_s[-1],
-                               max_mean_error_m=cfg.max_mean_error_m)
+                               max_mean_error_m=cfg.max_mean_error_m, prior=prior)
     rep.counts.update(hypotheses_evaluated=int(stats.evaluated), hypotheses_kept=int(len(hyp)),
                       hypotheses_per_second=round(stats.per_second, 1))
     searched = np.unique(hyp.segment)
@@ -423,6 +435,43 @@ def run(ctx) -> None:
         frame_sim3 = [T.to_sim3(float(dz)).compose(lf.sim3()) for T, dz in zip(frame_sim2, vfit.offset)]
     rep.counts["terrain_points"] = vfit.points_used
 
+    icp_poses, S_icp = None, None
+    weak = len(matched) < cfg.min_matched_segments
+    if cfg.icp_baseline or (weak and gps_sim is not None):
+        with rep.phase("icp_baseline"):
+            coarse = gps_sim
+            if coarse is None:
+                # Without GPS the coarse start is the registration's best-supported single transform.
+                k = int(np.argmax(mass))
+                coarse = chosen[int(m[k])].to_sim3(float(np.median(vfit.offset))).compose(lf.sim3())
+            rng = np.random.default_rng(0)
+            sub = rng.choice(len(xyz), min(len(xyz), 30000), replace=False)
+            sat_n = fusion.dsm_normals(inp.satellite.xyz, inp.dsm, inp.transform)
+            r_icp = icp.point_to_plane(coarse.apply(xyz[sub]), inp.satellite.xyz, sat_n,
+                                       max_distance_m=cfg.icp_max_distance_m, iterations=cfg.icp_iterations)
+            S_icp = r_icp.transform.compose(coarse)
+            if cfg.icp_baseline:
+                icp_poses = [_wc_under(p, S_icp) for p in inp.poses_wc]
+            rep.counts["icp_inliers"] = r_icp.inliers
+            rep.extra["icp"] = {"rmse_m": r_icp.rmse_m, "iterations": r_icp.iterations,
+                                "coarse_start": "gps" if gps_sim is not None else "best segment"}
+
+    rep.counts["method"] = "building boundaries"
+    if weak:
+        if gps_sim is not None:
+            # Two walls leave the boundary match free to slide onto a neighbouring
+            # building (the small city: 13 m off); the GPS start refined by ICP on the
+            # whole cloud is then the better-supported answer.
+            log.warning("registration: only %d façade segment(s) matched (need %d): using the GPS track "
+                        "refined by point-to-plane ICP instead of the building boundaries", len(matched),
+                        cfg.min_matched_segments)
+            frame_sim3 = [S_icp] * len(frame_sim3)
+            rep.counts["method"] = "gps + icp (too few façade segments)"
+        else:
+            log.warning("registration: only %d façade segment(s) matched (need %d) and no GPS: the result "
+                        "rests on too little evidence, check it", len(matched), cfg.min_matched_segments)
+            rep.counts["method"] = "building boundaries (weak: too few façade segments)"
+
     with rep.phase("apply"):
         reg_xyz, reg_n = _apply_per_frame(xyz, inp.ground.normals, point_frame, frame_sim3)
         poses_utm = [_wc_under(p, S) for p, S in zip(inp.poses_wc, frame_sim3)]
@@ -452,25 +501,6 @@ def run(ctx) -> None:
 
     registered = PointCloud(reg_xyz, inp.ground.rgb, None if reg_n is None else reg_n.astype(np.float32),
                             np.full(len(reg_xyz), SOURCE_GROUND, np.uint8), inp.ground.visibility)
-
-    icp_poses = None
-    if cfg.icp_baseline:
-        with rep.phase("icp_baseline"):
-            coarse = gps_sim
-            if coarse is None:
-                # Without GPS the coarse start is the registration's best-supported single transform.
-                k = int(np.argmax(mass))
-                coarse = chosen[int(m[k])].to_sim3(float(np.median(vfit.offset))).compose(lf.sim3())
-            rng = np.random.default_rng(0)
-            sub = rng.choice(len(xyz), min(len(xyz), 30000), replace=False)
-            sat_n = fusion.dsm_normals(inp.satellite.xyz, inp.dsm, inp.transform)
-            r_icp = icp.point_to_plane(coarse.apply(xyz[sub]), inp.satellite.xyz, sat_n,
-                                       max_distance_m=cfg.icp_max_distance_m, iterations=cfg.icp_iterations)
-            S_icp = r_icp.transform.compose(coarse)
-            icp_poses = [_wc_under(p, S_icp) for p in inp.poses_wc]
-            rep.counts["icp_inliers"] = r_icp.inliers
-            rep.extra["icp"] = {"rmse_m": r_icp.rmse_m, "iterations": r_icp.iterations,
-                                "coarse_start": "gps" if gps_sim is not None else "best segment"}
 
     with rep.phase("fusion"):
         sat = inp.satellite

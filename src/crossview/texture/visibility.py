@@ -57,14 +57,20 @@ def first_hits(caster, view: View, step: int = 1, chunk_rays: int = 1 << 20) -> 
     return out.reshape(h, w)
 
 
-def projected_area(view: View, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area in pixels of each face's projection; inf when a vertex is behind the camera."""
+def projected_area(view: View, vertices: np.ndarray, faces: np.ndarray, with_extent: bool = False):
+    """Area in pixels of each face's projection; inf when a vertex is behind the camera.
+    With `with_extent`, also the longer side of its pixel bounding box (inf likewise)."""
     px, depth = view.project(vertices[faces.reshape(-1)])
     px = px.reshape(-1, 3, 2)
     a = 0.5 * np.abs((px[:, 1, 0] - px[:, 0, 0]) * (px[:, 2, 1] - px[:, 0, 1])
                      - (px[:, 2, 0] - px[:, 0, 0]) * (px[:, 1, 1] - px[:, 0, 1]))
-    a[(depth.reshape(-1, 3) <= 1e-6).any(axis=1)] = np.inf
-    return a
+    behind = (depth.reshape(-1, 3) <= 1e-6).any(axis=1)
+    a[behind] = np.inf
+    if not with_extent:
+        return a
+    ext = (px.max(axis=1) - px.min(axis=1)).max(axis=1)
+    ext[behind | ~np.isfinite(ext)] = np.inf
+    return a, ext
 
 
 def _blocks(a: np.ndarray, step: int, how: str) -> np.ndarray:
@@ -98,7 +104,13 @@ def observe(view_index: int, ids: np.ndarray, image: np.ndarray, grad: np.ndarra
     q = np.bincount(inv, weights=_blocks(grad, step, "sum").reshape(-1)[idx])
     rgb = _blocks(image, step, "mean").reshape(-1, 3)[idx]
     col = np.stack([np.bincount(inv, weights=rgb[:, c]) for c in range(3)], axis=1) / rays[:, None]
-    area = projected_area(view, vertices, faces[uniq])
+    area, extent = projected_area(view, vertices, faces[uniq], with_extent=True)
+    # A face reaching behind the camera, or projecting wider than twice the image
+    # (a vertex just in front of the lens), cannot be cut into a chart of this view:
+    # its projection runs off towards infinity. Other views or the orthophoto take it.
+    sane = np.isfinite(area) & (extent <= 2 * max(view.width, view.height))
+    if not sane.all():
+        uniq, n, q, col, area = uniq[sane], n[sane], q[sane], col[sane], area[sane]
     frac = np.minimum(1.0, n / np.maximum(area, 1.0))
     return Observations(view_index, uniq.astype(np.int64), n, q, col, frac)
 
