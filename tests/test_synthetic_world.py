@@ -2,6 +2,7 @@
 video frame count and intrinsics, determinism of the parts, truth isolation."""
 import hashlib
 import json
+import re
 
 import numpy as np
 import pytest
@@ -154,6 +155,17 @@ def test_demo_runs_what_exists_and_names_the_rest(synth_ws):
             assert f"{name:<10} not built yet" in r.stdout
     assert "report:" in r.stdout and (root / "evaluation" / "report.html").exists()
     assert (root / "evaluation" / "metrics.json").exists()
+    # The demo records a failed stage and carries on; that must not pass for a result.
+    for name in STAGES:
+        assert not re.search(rf"{name}\s+[│|]\s+(failed|blocked)", r.stdout), r.stdout
+    # Loose bounds, far from the targets, that a broken chain misses by far (the
+    # registration was once 82 m off with every stage "ran").
+    m = json.loads((root / "evaluation" / "metrics.json").read_text())
+    assert m["satellite"]["completeness"] > 0.4
+    assert m["ground"]["ate_pct"] < 2.0 and m["ground"]["frames_registered"] >= 0.95 * m["ground"]["frames"]
+    assert m["registration"]["rmse_in_dsm_frame_m"] < 6.0
+    assert m["mesh"]["fscore_in_dsm_frame"] > 0.3
+    assert m["texture"]["textured_face_ratio"] > 0.9
 
 
 @pytest.mark.slow

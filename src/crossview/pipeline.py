@@ -124,7 +124,7 @@ def staleness(spec: StageSpec, ws: Workspace, cfg: Config) -> str | None:
     """None when the stage is fresh, else why it has to run."""
     report = ws.report_path(spec.name)
     if not report.exists():
-        return "never completed"
+        return "no finished run yet"
     missing = [p for p in spec.outputs(ws) if not p.exists()]
     if missing:
         return f"missing {missing[0].relative_to(ws.root)}"

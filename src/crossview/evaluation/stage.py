@@ -213,7 +213,10 @@ def highest_per_cell(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.n
     return out.reshape(shape)
 
 
-def evaluate_mesh(ws: Workspace, cfg: Config) -> dict:
+def evaluate_mesh(ws: Workspace, cfg: Config, satellite_offset_m=None) -> dict:
+    """F-score against the truth mesh; with the satellite DSM's offset known (see
+    `evaluate_registration`) also in the DSM's frame: a model built on an RPC-only DSM
+    carries its metres of pointing error, which a 0.5 m tolerance cannot absorb."""
     from crossview.evaluation.metrics import mesh_accuracy
     from crossview.geometry.geodesy import LocalFrame
     from crossview.io.mesh import read_mesh
@@ -237,13 +240,16 @@ def evaluate_mesh(ws: Workspace, cfg: Config) -> dict:
             out["poisson_fscore"] = prf.fscore
         else:
             out.update(fscore=prf.fscore, precision=prf.precision, recall=prf.recall)
+            if satellite_offset_m is not None:
+                moved = v - np.asarray(satellite_offset_m, np.float64)
+                out["fscore_in_dsm_frame"] = mesh_accuracy(moved, est.faces, ref.vertices, ref.faces, tau).fscore
     return out
 
 
 TEXTURE_EVAL_VIEWS = 40   # held-out frames rendered at most (evenly spread)
 
 
-def evaluate_texture(ws: Workspace, model_dir: Path | None = None) -> dict:
+def evaluate_texture(ws: Workspace, model_dir: Path | None = None, satellite_offset_m=None) -> dict:
     """The textured model rendered (Embree) into the held-out truth cameras, against the
     frames: PSNR over the pixels that hit the model. Held out = truth frames without a
     camera in registration/cameras (the texture bench leaves out every tenth); without
@@ -276,6 +282,12 @@ def evaluate_texture(ws: Workspace, model_dir: Path | None = None) -> dict:
     K = Intrinsics.from_dict(json.loads(ws.truth("intrinsics.json").read_text()))
     truth_frame = LocalFrame.load(ws.truth("frame.json"))
     model_frame = LocalFrame.load(model_dir / "offset.json")
+    # The model sits where the satellite DSM put it; with its offset known the truth
+    # cameras move with it (`evaluate_mesh`), so the colours, not the DSM's pointing
+    # error, are measured.
+    shift = np.zeros(3) if satellite_offset_m is None else np.asarray(satellite_offset_m, np.float64)
+    if satellite_offset_m is not None:
+        out["frame"] = "dsm"
     used: set[int] = set()
     if ws.registration("cameras").exists():
         used = {frame_index(im.name) for im in read_colmap_model(ws.registration("cameras")).images}
@@ -289,7 +301,7 @@ def evaluate_texture(ws: Workspace, model_dir: Path | None = None) -> dict:
     sq, n, hits, total = 0.0, 0, 0, 0
     for fi, rgb in iter_frames(ws, frames):
         wfc = poses[fi]
-        c = model_frame.utm_to_local(truth_frame.local_to_utm(wfc.t[None]))[0]
+        c = model_frame.utm_to_local(truth_frame.local_to_utm(wfc.t[None]) + shift)[0]
         cam = PinholeCamera(K, SE3(wfc.R.T, -wfc.R.T @ c))
         img, hit, _ = renderer.render(cam)
         ref = rgb.reshape(-1, 3).astype(np.float32)
@@ -322,8 +334,8 @@ def evaluate_workspace(ws: Workspace, cfg: Config, only: tuple[str, ...] | None 
     metrics: dict = {}
     parts = (("satellite", lambda: evaluate_satellite(ws, truth)), ("ground", lambda: evaluate_ground(ws)),
              ("register", lambda: evaluate_registration(ws, metrics.get("satellite", {}).get("dsm_offset_m"))),
-             ("mesh", lambda: evaluate_mesh(ws, cfg)),
-             ("texture", lambda: evaluate_texture(ws)))
+             ("mesh", lambda: evaluate_mesh(ws, cfg, metrics.get("satellite", {}).get("dsm_offset_m"))),
+             ("texture", lambda: evaluate_texture(ws, satellite_offset_m=metrics.get("satellite", {}).get("dsm_offset_m"))))
     for stage, fn in parts:
         if want(stage):
             vals = fn()

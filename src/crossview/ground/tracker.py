@@ -11,7 +11,8 @@ ends and a new one is initialized (never an exception).
 keyframes: when the tracked count drops below `keyframe_min_ratio` of the
 reference keyframe's, or after `keyframe_max_gap` frames; new points are
 triangulated against the previous keyframes, weak points culled, then a local BA
-runs, and every `full_every` keyframes a full one, both self-calibrating.
+runs, and every `full_every` keyframes (once the map has grown by `full_growth`
+since the last) a full one, both self-calibrating.
 """
 from __future__ import annotations
 
@@ -417,7 +418,8 @@ class Tracker:
         nk = len(smap.keyframes)
         self.kfs_since_full += 1
         early = nk in (6, 10, 16, 24, 35, 50, 70)
-        if early or self.kfs_since_full >= b.full_every:
+        grown = nk >= b.full_growth * (nk - self.kfs_since_full)
+        if early or (self.kfs_since_full >= b.full_every and grown):
             self._full(max_iterations=b.full_iterations)
             self.kfs_since_full = 0
         else:
