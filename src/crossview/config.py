@@ -165,7 +165,8 @@ class RegistrationConfig(_Section):
     refit_rounds: int = Field(2, ge=1, le=10, description="re-fits of every segment from the path warp")
     anchor_max_error_m: float = Field(1.0, gt=0, description="mean boundary distance above which a segment is no anchor")
     warp_node_spacing_m: float = Field(10.0, gt=0, description="arc-length step of the per-camera warp's nodes")
-    warp_smoothness: float = Field(30.0, ge=0, description="weight of the warp's second-difference prior")
+    warp_smoothness: float = Field(100.0, ge=0, description="weight of the warp's second-difference prior "
+                                   "(medium bench: 30 -> 100 took segments within 1 m / 2 deg from 85 to 97 %)")
     warp_points_per_segment: int = Field(200, ge=3, description="points of a segment in the warp fit")
     warp_error_floor_m: float = Field(0.1, gt=0, description="segment weight 1 / (mean error + this)")
     warp_icp_rounds: int = Field(3, ge=0, le=20, description="polishes of the warp on the distance map")
