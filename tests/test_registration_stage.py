@@ -86,3 +86,27 @@ def test_register_refuses_a_degenerate_ground_cloud(small_ws, tmp_path):
     with pytest.raises(InputError, match="degenerate"):
         _run(ws)
     assert not ws.registration("fused.las").exists()
+
+
+def test_too_few_segments_with_gps_fall_back_to_gps_and_icp(small_ws, tmp_path):
+    """Below `min_matched_segments` the boundary match is not trusted: with a GPS
+    track the cameras are the GPS start refined by ICP, said in the report."""
+    import yaml
+
+    from crossview.io.trajectory import read_tum
+
+    root = tmp_path / "ws"
+    shutil.copytree(small_ws.root, root, ignore=shutil.ignore_patterns("registration"))
+    cfg = yaml.safe_load((root / "config.yaml").read_text()) or {}
+    cfg.setdefault("registration", {})["min_matched_segments"] = 10_000
+    (root / "config.yaml").write_text(yaml.safe_dump(cfg))
+    ws = Workspace(root)
+    assert ws.gps_path.exists()
+    rep = _run(ws)
+    assert rep.counts["method"].startswith("gps + icp")
+    _, ours = read_tum(ws.registration("trajectory_utm.tum"))
+    _, icp = read_tum(ws.registration("trajectory_utm_icp.tum"))
+    assert np.allclose([p.t for p in ours], [p.t for p in icp])
+    from crossview.evaluation.stage import evaluate_registration
+
+    assert evaluate_registration(ws)["rmse_m"] < 5.0
