@@ -43,7 +43,7 @@ def _results(metrics: dict, prefix: str = "") -> dict:
         name = f"{prefix}{k}"
         if isinstance(v, dict):
             out.update(_results(v, name + "."))
-        elif isinstance(v, (int, float)) and not isinstance(v, bool) and not any(t in k for t in VOLATILE):
+        elif isinstance(v, (int, float)) and not isinstance(v, bool) and not any(t in name for t in VOLATILE):
             out[name] = float(v)
     return out
 
@@ -107,15 +107,18 @@ def uninterrupted(tmp_path_factory, synth_ws):
     return ref
 
 
-# Both fail today before any kill matters: on the small city the real chain stops at
-# `register` ("no ground points over the DSM terrain": the satellite DSM there is 53 %
-# valid under the cameras and none of the ground cloud's road points lands on a terrain
-# cell), while the register bench's isolated inputs pass. Not strict: they turn green
-# when the chain does.
-CHAIN_BROKEN = pytest.mark.xfail(reason="register fails on the real small chain (issue #9)", strict=False)
+# Measured 2026-12-15 on the real small chain: the distributed run survives its killed
+# worker and reproduces satellite, ground and registration exactly, but the mesh differs
+# in the fourth digit (F 0.05804 vs 0.05797) and the texture after it. The kill test
+# then had two bugs of its own (fixed: timings compared as results; "register" for the
+# stage folder "registration", so the second kill never fired) and is not re-measured.
+CHAIN_BROKEN = pytest.mark.xfail(reason="mesh not bit-identical across schedulers (issue #9)", strict=False)
+# the module fixture (synthesis and a whole run) counts towards the first test's limit
+LONG = pytest.mark.timeout(5400)
 
 
 @pytest.mark.slow
+@LONG
 @CHAIN_BROKEN
 def test_kill_9_mid_stage_then_rerun_gives_the_uninterrupted_metrics(tmp_path, synth_ws, uninterrupted):
     src, _ = synth_ws
@@ -124,7 +127,7 @@ def test_kill_9_mid_stage_then_rerun_gives_the_uninterrupted_metrics(tmp_path, s
     with open(tmp_path / "killed.log", "w") as log:
         _kill_during(ws, "ground", "satellite", log)
         _check_final_files(ws)
-        _kill_during(ws, "mesh", "register", log)
+        _kill_during(ws, "mesh", "registration", log)      # stage folders, not verbs
         _check_final_files(ws)
     r = run_cli("run", ws, timeout=3600)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -135,6 +138,7 @@ def test_kill_9_mid_stage_then_rerun_gives_the_uninterrupted_metrics(tmp_path, s
 
 
 @pytest.mark.slow
+@LONG
 @CHAIN_BROKEN
 def test_distributed_run_with_a_worker_killed_mid_satellite(tmp_path, synth_ws, uninterrupted, cluster):
     addr, client, procs = cluster
