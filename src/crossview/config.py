@@ -149,6 +149,8 @@ class RegistrationConfig(_Section):
     max_mean_error_m: float = Field(2.0, gt=0, description="seed 3.3.2: 2 m")
     min_matched_segments: int = Field(3, ge=1, description="fewer matched façade segments do not fix the "
                                       "registration: with GPS, the GPS track refined by ICP is used instead")
+    gps_agreement_m: float = Field(8.0, gt=0, description="with gps.csv: a boundary result farther (RMS, "
+                                   "horizontal) from the GPS track is replaced by the GPS track refined by ICP")
     gps_search_radius_m: float = Field(15.0, gt=0, description="with gps.csv: a segment is searched only this "
                                        "close to where the GPS track puts it (fix error + drift)")
     gps_max_rotation_deg: float = Field(10.0, gt=0, le=180, description="with gps.csv: rotations searched "

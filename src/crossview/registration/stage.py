@@ -122,6 +122,21 @@ def _gps_similarity(inp: Inputs) -> Sim3 | None:
     return umeyama(src, utm[ok], with_scale=True)
 
 
+def _gps_disagreement(inp: Inputs, centres: np.ndarray, frame_sim3: list[Sim3]) -> float | None:
+    """Horizontal RMS (m) between the registered camera centres and the GPS fixes at the
+    same times; None without GPS. A few walls can be matched onto a neighbouring
+    building consistently with each other, but not with the GPS track."""
+    if inp.gps_utm is None:
+        return None
+    t, utm = inp.gps_utm
+    ok = (t >= inp.stamps[0]) & (t <= inp.stamps[-1])
+    if ok.sum() < 3:
+        return None
+    reg = np.array([S.apply(c[None])[0] for S, c in zip(frame_sim3, centres)])
+    at = np.stack([np.interp(t[ok], inp.stamps, reg[:, k]) for k in range(2)], axis=1)
+    return float(np.sqrt(np.mean(np.sum((at - utm[ok, :2]) ** 2, axis=1))))
+
+
 def _first_views(cloud: PointCloud) -> np.ndarray:
     """Smallest camera id per point (the first camera that saw it), -1 when none."""
     vis = cloud.visibility
@@ -456,17 +471,24 @@ def run(ctx) -> None:
             rep.extra["icp"] = {"rmse_m": r_icp.rmse_m, "iterations": r_icp.iterations,
                                 "coarse_start": "gps" if gps_sim is not None else "best segment"}
 
+    gps_gap = _gps_disagreement(inp, centres, frame_sim3)
+    if gps_gap is not None:
+        rep.counts["gps_disagreement_m"] = round(gps_gap, 2)
+        if gps_gap > cfg.gps_agreement_m:
+            log.warning("registration: the building-boundary result lies %.1f m (RMS) from the GPS track "
+                        "(allowed %.1f m)", gps_gap, cfg.gps_agreement_m)
+            weak = True
     rep.counts["method"] = "building boundaries"
     if weak:
         if gps_sim is not None:
             # Two walls leave the boundary match free to slide onto a neighbouring
             # building (the small city: 13 m off); the GPS start refined by ICP on the
             # whole cloud is then the better-supported answer.
-            log.warning("registration: only %d façade segment(s) matched (need %d): using the GPS track "
-                        "refined by point-to-plane ICP instead of the building boundaries", len(matched),
-                        cfg.min_matched_segments)
+            log.warning("registration: %d façade segment(s) matched (need %d, and agreement with the GPS "
+                        "track): using the GPS track refined by point-to-plane ICP instead of the building "
+                        "boundaries", len(matched), cfg.min_matched_segments)
             frame_sim3 = [S_icp] * len(frame_sim3)
-            rep.counts["method"] = "gps + icp (too few façade segments)"
+            rep.counts["method"] = "gps + icp (too little façade evidence)"
         else:
             log.warning("registration: only %d façade segment(s) matched (need %d) and no GPS: the result "
                         "rests on too little evidence, check it", len(matched), cfg.min_matched_segments)
