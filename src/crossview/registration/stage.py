@@ -452,6 +452,13 @@ def run(ctx) -> None:
 
     icp_poses, S_icp = None, None
     weak = len(matched) < cfg.min_matched_segments
+    gps_gap = _gps_disagreement(inp, centres, frame_sim3)
+    if gps_gap is not None:
+        rep.counts["gps_disagreement_m"] = round(gps_gap, 2)
+        if gps_gap > cfg.gps_agreement_m:
+            log.warning("registration: the building-boundary result lies %.1f m (RMS) from the GPS track "
+                        "(allowed %.1f m)", gps_gap, cfg.gps_agreement_m)
+            weak = True
     if cfg.icp_baseline or (weak and gps_sim is not None):
         with rep.phase("icp_baseline"):
             coarse = gps_sim
@@ -471,13 +478,6 @@ def run(ctx) -> None:
             rep.extra["icp"] = {"rmse_m": r_icp.rmse_m, "iterations": r_icp.iterations,
                                 "coarse_start": "gps" if gps_sim is not None else "best segment"}
 
-    gps_gap = _gps_disagreement(inp, centres, frame_sim3)
-    if gps_gap is not None:
-        rep.counts["gps_disagreement_m"] = round(gps_gap, 2)
-        if gps_gap > cfg.gps_agreement_m:
-            log.warning("registration: the building-boundary result lies %.1f m (RMS) from the GPS track "
-                        "(allowed %.1f m)", gps_gap, cfg.gps_agreement_m)
-            weak = True
     rep.counts["method"] = "building boundaries"
     if weak:
         if gps_sim is not None:
