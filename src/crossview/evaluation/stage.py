@@ -332,17 +332,18 @@ def evaluate_workspace(ws: Workspace, cfg: Config, only: tuple[str, ...] | None 
     want = lambda s: only is None or s in only  # noqa: E731
     truth = _truth_dsm(ws)
     metrics: dict = {}
+    offset = lambda: metrics.get("satellite", {}).get("dsm_offset_m")  # noqa: E731  (known once satellite ran)
     parts = (("satellite", lambda: evaluate_satellite(ws, truth)), ("ground", lambda: evaluate_ground(ws)),
-             ("register", lambda: evaluate_registration(ws, metrics.get("satellite", {}).get("dsm_offset_m"))),
-             ("mesh", lambda: evaluate_mesh(ws, cfg, metrics.get("satellite", {}).get("dsm_offset_m"))),
-             ("texture", lambda: evaluate_texture(ws, satellite_offset_m=metrics.get("satellite", {}).get("dsm_offset_m"))))
+             ("register", lambda: evaluate_registration(ws, offset())),
+             ("mesh", lambda: evaluate_mesh(ws, cfg, offset())),
+             ("texture", lambda: evaluate_texture(ws, satellite_offset_m=offset())))
     for stage, fn in parts:
         if want(stage):
             vals = fn()
             if vals:
                 metrics[STAGE_GROUPS[stage]] = vals
     if want("register"):
-        comb = evaluate_combined(ws, truth, metrics.get("satellite", {}).get("dsm_offset_m"))
+        comb = evaluate_combined(ws, truth, offset())
         if comb:
             metrics["combined"] = comb
     t, m = _timings(ws)

@@ -107,34 +107,40 @@ def _check_ground(cloud: PointCloud, path) -> None:
         raise InputError("degenerate ground cloud: its points lie on a line or a plane", path)
 
 
-def _gps_similarity(inp: Inputs) -> Sim3 | None:
-    """Trajectory (ground frame) -> GPS (UTM) similarity from time-matched fixes."""
+def _gps_fixes(inp: Inputs, track: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(track interpolated at the GPS times, GPS UTM) over the fixes within the video,
+    None without GPS or with fewer than three; track is (n_frames, k) at inp.stamps."""
     if inp.gps_utm is None:
         return None
     t, utm = inp.gps_utm
-    c = np.array([p.t for p in inp.poses_wc])
     ok = (t >= inp.stamps[0]) & (t <= inp.stamps[-1])
     if ok.sum() < 3:
         return None
-    src = np.stack([np.interp(t[ok], inp.stamps, c[:, k]) for k in range(3)], axis=1)
+    at = np.stack([np.interp(t[ok], inp.stamps, track[:, k]) for k in range(track.shape[1])], axis=1)
+    return at, utm[ok]
+
+
+def _gps_similarity(inp: Inputs) -> Sim3 | None:
+    """Trajectory (ground frame) -> GPS (UTM) similarity from time-matched fixes."""
+    pair = _gps_fixes(inp, np.array([p.t for p in inp.poses_wc]))
+    if pair is None:
+        return None
+    src, utm = pair
     if np.linalg.norm(src - src.mean(0), axis=1).max() < 1e-9:
         return None
-    return umeyama(src, utm[ok], with_scale=True)
+    return umeyama(src, utm, with_scale=True)
 
 
 def _gps_disagreement(inp: Inputs, centres: np.ndarray, frame_sim3: list[Sim3]) -> float | None:
     """Horizontal RMS (m) between the registered camera centres and the GPS fixes at the
     same times; None without GPS. A few walls can be matched onto a neighbouring
     building consistently with each other, but not with the GPS track."""
-    if inp.gps_utm is None:
+    reg = np.array([S.apply(c[None])[0, :2] for S, c in zip(frame_sim3, centres)])
+    pair = _gps_fixes(inp, reg)
+    if pair is None:
         return None
-    t, utm = inp.gps_utm
-    ok = (t >= inp.stamps[0]) & (t <= inp.stamps[-1])
-    if ok.sum() < 3:
-        return None
-    reg = np.array([S.apply(c[None])[0] for S, c in zip(frame_sim3, centres)])
-    at = np.stack([np.interp(t[ok], inp.stamps, reg[:, k]) for k in range(2)], axis=1)
-    return float(np.sqrt(np.mean(np.sum((at - utm[ok, :2]) ** 2, axis=1))))
+    at, utm = pair
+    return float(np.sqrt(np.mean(np.sum((at - utm[:, :2]) ** 2, axis=1))))
 
 
 def _first_views(cloud: PointCloud) -> np.ndarray:

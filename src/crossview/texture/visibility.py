@@ -57,17 +57,15 @@ def first_hits(caster, view: View, step: int = 1, chunk_rays: int = 1 << 20) -> 
     return out.reshape(h, w)
 
 
-def projected_area(view: View, vertices: np.ndarray, faces: np.ndarray, with_extent: bool = False):
-    """Area in pixels of each face's projection; inf when a vertex is behind the camera.
-    With `with_extent`, also the longer side of its pixel bounding box (inf likewise)."""
+def projected_area(view: View, vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Area in pixels of each face's projection and the longer side of its pixel
+    bounding box; both inf when a vertex is behind the camera."""
     px, depth = view.project(vertices[faces.reshape(-1)])
     px = px.reshape(-1, 3, 2)
     a = 0.5 * np.abs((px[:, 1, 0] - px[:, 0, 0]) * (px[:, 2, 1] - px[:, 0, 1])
                      - (px[:, 2, 0] - px[:, 0, 0]) * (px[:, 1, 1] - px[:, 0, 1]))
     behind = (depth.reshape(-1, 3) <= 1e-6).any(axis=1)
     a[behind] = np.inf
-    if not with_extent:
-        return a
     ext = (px.max(axis=1) - px.min(axis=1)).max(axis=1)
     ext[behind | ~np.isfinite(ext)] = np.inf
     return a, ext
@@ -104,7 +102,7 @@ def observe(view_index: int, ids: np.ndarray, image: np.ndarray, grad: np.ndarra
     q = np.bincount(inv, weights=_blocks(grad, step, "sum").reshape(-1)[idx])
     rgb = _blocks(image, step, "mean").reshape(-1, 3)[idx]
     col = np.stack([np.bincount(inv, weights=rgb[:, c]) for c in range(3)], axis=1) / rays[:, None]
-    area, extent = projected_area(view, vertices, faces[uniq], with_extent=True)
+    area, extent = projected_area(view, vertices, faces[uniq])
     # A face reaching behind the camera, or projecting wider than twice the image
     # (a vertex just in front of the lens), cannot be cut into a chart of this view:
     # its projection runs off towards infinity. Other views or the orthophoto take it.
