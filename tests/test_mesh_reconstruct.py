@@ -176,3 +176,25 @@ def test_long_edge_filter_keeps_steep_walls_only():
     kept = drop_long_edges(v, f, 4.0, wall_max_nz=0.1)
     assert len(kept) == k + 1 and (kept[-1] == [0, 1, 3 * k]).all()
     assert len(drop_long_edges(v, f, 4.0, wall_max_nz=0.0)) == k
+
+
+def test_ray_evidence_is_the_same_bits_for_any_thread_count():
+    # a local run and a Dask worker run the walk with different thread counts
+    from crossview.mesh.raywalk import accumulate_rays
+
+    rng = np.random.default_rng(7)
+    pts = rng.uniform(0, 1, (400, 3))
+    tri = tetrahedralize(pts)
+    n = 3000
+    ends = rng.integers(0, 400, n).astype(np.int64)
+    origins = rng.uniform(-0.5, 1.5, (n, 3))
+    origins[:, 2] = 1.5
+    starts = tri.locate(np.clip(origins, 0.01, 0.99), np.zeros(n, np.int64)).astype(np.int64)
+    origins = np.clip(origins, 0.01, 0.99)
+    w = rng.uniform(1, 40, n)
+    sig = rng.uniform(0.01, 0.1, n)
+    out = [accumulate_rays(tri.points, tri.tets, tri.neighbors, starts, origins, ends, w, sig, 5000, k)
+           for k in (1, 2, 3, 7)]
+    assert out[0][0].sum() > 0
+    for o in out[1:]:
+        assert np.array_equal(o[0], out[0][0]) and np.array_equal(o[1], out[0][1])

@@ -239,3 +239,19 @@ def test_blending_views_averages_their_noise():
     assert counts["texels_blended"] > 0.95 * len(ref) and counts["views_blended_only"] == 3
     e1, e4 = np.sqrt(((one - ref) ** 2).mean()), np.sqrt(((four - ref) ** 2).mean())
     assert e1 > 10 and e4 < 0.6 * e1          # four independent samples: about half the noise
+
+
+def test_bicubic_sampling_keeps_more_detail_than_bilinear():
+    from crossview.texture.raster import sample_image
+
+    x = np.arange(64, dtype=np.float64)
+    f = lambda u: 128 + 100 * np.sin(2 * np.pi * u / 5.0)  # noqa: E731  (a 5-pixel period: fine detail)
+    img = np.repeat(f(x)[None, :], 8, axis=0).astype(np.float32)
+    u = np.linspace(10, 50, 200)
+    px = np.stack([u, np.full_like(u, 4.0)], axis=1)
+    err_lin = np.abs(sample_image(img, px) - f(u)).mean()
+    err_cub = np.abs(sample_image(img, px, cubic=True) - f(u)).mean()
+    assert err_cub < 0.5 * err_lin
+    # on the pixel centres both return the image itself
+    ctr = np.stack([x[5:20], np.full(15, 3.0)], axis=1)
+    assert np.allclose(sample_image(img, ctr, cubic=True), img[3, 5:20], atol=1e-3)

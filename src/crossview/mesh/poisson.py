@@ -16,13 +16,15 @@ def available() -> bool:
 
 
 def screened_poisson(xyz: np.ndarray, normals: np.ndarray | None, depth: int, density_quantile: float = 0.02,
-                     n_threads: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                     n_threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """(vertices, faces) of the screened-Poisson surface of the points.
 
     Points without a usable normal get one estimated from 20 neighbours and turned
     to face up (+z), which is right for the satellite points (seen from above).
     Vertices whose Poisson density is in the lowest `density_quantile` (the
     surface Poisson invents far from any point) are removed, the usual trimming.
+    One thread by default: open3d's multi-threaded Poisson is not reproducible (two
+    runs on the same points differ), and a re-run must give the same metrics.
     """
     import open3d as o3d
 

@@ -91,6 +91,9 @@ def walk_one(points, tets, neighbors, start, a, b, end_vertex, max_steps, cells_
     return n
 
 
+FIXED_POINT = float(2 ** 28)   # 10^7 rays of weight 300 into one cell still fit int64; resolution 4e-9
+
+
 @numba.njit(cache=True, parallel=True)
 def accumulate_rays(points, tets, neighbors, starts, origins, ends, weights, sigmas, max_steps,
                     n_threads):
@@ -104,11 +107,16 @@ def accumulate_rays(points, tets, neighbors, starts, origins, ends, weights, sig
     the origin's cell gets `weight` towards the source.
     Returns (face weights (m, 4), source weights (m,), cells visited per ray,
     whether the walk ended inside the triangulation rather than leaving it).
+
+    The sums are accumulated in fixed point (int64, FIXED_POINT units per 1.0):
+    integer addition does not depend on its order, so the weights, and the min-cut
+    surface after them, are the same bits whatever the thread count (a local run and
+    a Dask worker differ there). The rounding is below 2e-9 per ray.
     """
     m = tets.shape[0]
     nr = starts.shape[0]
-    face = np.zeros((n_threads, m, 4))
-    src = np.zeros((n_threads, m))
+    face = np.zeros((n_threads, m, 4), np.int64)
+    src = np.zeros((n_threads, m), np.int64)
     visited = np.zeros(nr, np.int64)
     reached = np.zeros(nr, np.bool_)
     chunk = (nr + n_threads - 1) // n_threads
@@ -124,7 +132,7 @@ def accumulate_rays(points, tets, neighbors, starts, origins, ends, weights, sig
             b = points[ends[r]]
             length = np.sqrt(((b - a) ** 2).sum())
             w = weights[r]
-            src[th, s] += w
+            src[th, s] += np.int64(np.rint(w * FIXED_POINT))
             k = walk_one(points, tets, neighbors, s, a, b, ends[r], max_steps, cells, ts)
             visited[r] = k
             for q in range(k):
@@ -134,8 +142,8 @@ def accumulate_rays(points, tets, neighbors, starts, origins, ends, weights, sig
                     reached[r] = True
                     continue
                 d = (1.0 - ts[q]) * length
-                face[th, code // 5, f] += w * (1.0 - np.exp(-d * d * inv2s2))
-    return face.sum(axis=0), src.sum(axis=0), visited, reached
+                face[th, code // 5, f] += np.int64(np.rint(w * (1.0 - np.exp(-d * d * inv2s2)) * FIXED_POINT))
+    return face.sum(axis=0) / FIXED_POINT, src.sum(axis=0) / FIXED_POINT, visited, reached
 
 
 @numba.njit(cache=True)

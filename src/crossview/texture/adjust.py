@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crossview.texture.atlas import Atlas
-from crossview.texture.raster import sample_bilinear
+from crossview.texture.raster import sample_image
 from crossview.texture.selection import UNLABELLED
 
 SAMPLES_PER_EDGE = 8
@@ -70,7 +70,7 @@ def sample_atlas(at: Atlas, views: list, which: np.ndarray, xyz: np.ndarray) -> 
     out = np.zeros((len(xyz), 3), np.float32)
     for k in np.unique(page):
         sel = np.flatnonzero(page == k)
-        out[sel] = sample_bilinear(at.pages[k], pos[sel])
+        out[sel] = sample_image(at.pages[k], pos[sel])
     return out
 
 

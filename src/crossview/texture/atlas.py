@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crossview.texture.raster import rasterize, sample_bilinear
+from crossview.texture.raster import rasterize, sample_image
 from crossview.texture.selection import UNLABELLED
 
 NEUTRAL_GREY = 128
@@ -178,7 +178,7 @@ def cut_charts(at: Atlas, label: int, image: np.ndarray, raw: np.ndarray, raw_pr
         if p.texels is not None and len(p.texels):
             tri = vertices[p.verts][p.local_faces(faces)[p.texel_face]]
             X = np.einsum("nk,nkc->nc", p.texel_bary, tri)
-            col = sample_bilinear(raw, raw_project(X))
+            col = sample_image(raw, raw_project(X), cubic=True)
             page.reshape(-1, 3)[p.texels] = np.clip(np.rint(col), 0, 255).astype(np.uint8)
 
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crossview.texture.raster import sample_bilinear
+from crossview.texture.raster import sample_image
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,7 +136,7 @@ class Blender:
         px = raw_project(np.vstack(pts))
         inside = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] <= W - 1) & (px[:, 1] <= H - 1)
         inside &= np.isfinite(px).all(axis=1)
-        col = sample_bilinear(raw, np.where(inside[:, None], px, 0.0))
+        col = sample_image(raw, np.where(inside[:, None], px, 0.0), cubic=True)
         o = 0
         for k, sub, w in parts:
             n = len(sub)

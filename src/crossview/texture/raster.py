@@ -42,9 +42,11 @@ def rasterize(tri_px: np.ndarray, height: int, width: int) -> tuple[np.ndarray, 
     return face, bary
 
 
-def sample_bilinear(image: np.ndarray, px: np.ndarray) -> np.ndarray:
+def sample_image(image: np.ndarray, px: np.ndarray, cubic: bool = False) -> np.ndarray:
     """Image (H, W[, C]) at pixel positions (n, 2) -> (n[, C]) float32, clamped at the border.
-    uint8 images are interpolated in 8 bits (OpenCV's fixed point: within 1/2 level)."""
+    uint8 images are interpolated in 8 bits (OpenCV's fixed point: within 1/2 level).
+    `cubic`: bicubic instead, for cutting texels from frames (the renderer's bilinear
+    lookup blurs them once more; bicubic keeps more of the frame's detail)."""
     import cv2
 
     px = np.asarray(px, np.float32).reshape(-1, 2)
@@ -59,5 +61,6 @@ def sample_bilinear(image: np.ndarray, px: np.ndarray) -> np.ndarray:
     grid = np.zeros((rows * cols, 2), np.float32)
     grid[:n] = px
     grid = grid.reshape(rows, cols, 2)
-    out = cv2.remap(img, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mode = cv2.INTER_CUBIC if cubic else cv2.INTER_LINEAR
+    out = cv2.remap(img, grid[..., 0], grid[..., 1], mode, borderMode=cv2.BORDER_REPLICATE)
     return out.reshape((rows * cols,) + img.shape[2:])[:n].astype(np.float32)

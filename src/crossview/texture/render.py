@@ -6,7 +6,7 @@ import numpy as np
 
 from crossview.geometry.pinhole import PinholeCamera
 from crossview.texture.export import TexturedModel
-from crossview.texture.raster import sample_bilinear
+from crossview.texture.raster import sample_image
 
 
 class ModelRenderer:
@@ -44,7 +44,7 @@ class ModelRenderer:
                 continue
             H, W = img.shape[:2]
             tp = np.stack([uv[sel, 0] * W - 0.5, (1.0 - uv[sel, 1]) * H - 0.5], axis=1)
-            out[idx[sel]] = sample_bilinear(img, tp)
+            out[idx[sel]] = sample_image(img, tp)
         return out, hit, h.tri
 
 
