@@ -71,6 +71,9 @@ def refine(sparse: Path, image_transforms: dict[int, Sim3], sigma_m: float,
     options.refine_extra_params = False
     if hasattr(options, "ceres") and hasattr(options.ceres, "solver_options"):
         options.ceres.solver_options.max_num_iterations = max_iterations
+        # one thread: Ceres' threaded Schur elimination sums in a varying order, and a
+        # last-bit change of a pose moves a point across a LAS quantum and the mesh after it
+        options.ceres.solver_options.num_threads = 1
     prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
     ba = pycolmap.create_pose_prior_bundle_adjuster(options, prior_options, config, priors, rec)
     summary = ba.solve()
