@@ -107,19 +107,17 @@ def uninterrupted(tmp_path_factory, synth_ws):
     return ref
 
 
-# Measured 2026-12-15 on the real small chain: the distributed run survives its killed
-# worker and reproduces satellite, ground and registration exactly, but the mesh differs
-# in the fourth digit (F 0.05804 vs 0.05797) and the texture after it. The kill test
-# then had two bugs of its own (fixed: timings compared as results; "register" for the
-# stage folder "registration", so the second kill never fired) and is not re-measured.
-CHAIN_BROKEN = pytest.mark.xfail(reason="mesh not bit-identical across schedulers (issue #9)", strict=False)
+# Both pass since 2026-12-15 (28 min on 2 cores): the mesh's ray evidence is summed in
+# fixed point (the same bits for any thread count), the Poisson baseline and the
+# registration's pose-prior BA run on one thread. Before that, a resumed or distributed
+# run matched satellite, ground and registration metrics but the mesh F only to its
+# fourth digit.
 # the module fixture (synthesis and a whole run) counts towards the first test's limit
 LONG = pytest.mark.timeout(5400)
 
 
 @pytest.mark.slow
 @LONG
-@CHAIN_BROKEN
 def test_kill_9_mid_stage_then_rerun_gives_the_uninterrupted_metrics(tmp_path, synth_ws, uninterrupted):
     src, _ = synth_ws
 
@@ -139,7 +137,6 @@ def test_kill_9_mid_stage_then_rerun_gives_the_uninterrupted_metrics(tmp_path, s
 
 @pytest.mark.slow
 @LONG
-@CHAIN_BROKEN
 def test_distributed_run_with_a_worker_killed_mid_satellite(tmp_path, synth_ws, uninterrupted, cluster):
     addr, client, procs = cluster
     src, _ = synth_ws
