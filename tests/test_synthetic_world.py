@@ -142,6 +142,8 @@ def test_check_sees_the_synthetic_inputs(synth_ws):
     assert info["ground"]["videos"][0]["frames"] > 100 and info["ground"]["gps_fixes"] > 10
 
 
+# the whole pipeline: 8-10 min on 2 cores, over the suite's 600 s per-test default
+@pytest.mark.timeout(2400)
 def test_demo_runs_what_exists_and_names_the_rest(synth_ws):
     """`crossview demo` on the already generated city (synth is then a no-op)."""
     from conftest import run_cli
