@@ -187,10 +187,9 @@ def test_ray_evidence_is_the_same_bits_for_any_thread_count():
     tri = tetrahedralize(pts)
     n = 3000
     ends = rng.integers(0, 400, n).astype(np.int64)
-    origins = rng.uniform(-0.5, 1.5, (n, 3))
-    origins[:, 2] = 1.5
-    starts = tri.locate(np.clip(origins, 0.01, 0.99), np.zeros(n, np.int64)).astype(np.int64)
-    origins = np.clip(origins, 0.01, 0.99)
+    origins = rng.uniform(0.01, 0.99, (n, 3))
+    origins[:, 2] = 0.99
+    starts = tri.locate(origins, np.zeros(n, np.int64)).astype(np.int64)
     w = rng.uniform(1, 40, n)
     sig = rng.uniform(0.01, 0.1, n)
     out = [accumulate_rays(tri.points, tri.tets, tri.neighbors, starts, origins, ends, w, sig, 5000, k)
