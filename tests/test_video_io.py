@@ -49,3 +49,29 @@ def test_gps_round_trip_and_aliases(tmp_path):
     (tmp_path / "g4.csv").write_text("t,lat,lon\n0,400,-83\n")
     with pytest.raises(InputError, match="out of range"):
         read_gps_csv(tmp_path / "g4.csv")
+
+
+_WRITE_ONE = """
+import sys
+import numpy as np
+from crossview.io.video import write_video
+rng = np.random.default_rng(5)
+yy, xx = np.mgrid[0:304, 0:480]
+base = np.stack([128 + 100 * np.sin(xx / 9.0), 128 + 100 * np.cos(yy / 7.0), 128 + 60 * np.sin((xx + yy) / 13.0)], -1)
+write_video(sys.argv[1], [np.clip(np.roll(base, 3 * i, axis=1) + rng.normal(0, 6, base.shape), 0, 255).astype(np.uint8)
+                          for i in range(60)])
+"""
+
+
+def test_same_frames_give_the_same_file(tmp_path):
+    # The synthetic city's video must be reproducible: x264's threads and PyAV's BGR ->
+    # YUV conversion made the bytes differ between processes, one run in 4 to 12 on the
+    # city's frames (timing-dependent, so this check catches a regression only sometimes).
+    import subprocess
+    import sys
+
+    paths = [tmp_path / f"v{i}.mp4" for i in range(4)]
+    procs = [subprocess.Popen([sys.executable, "-c", _WRITE_ONE, str(p)]) for p in paths]
+    assert [p.wait(timeout=120) for p in procs] == [0] * 4
+    data = [p.read_bytes() for p in paths]
+    assert all(d == data[0] for d in data[1:])

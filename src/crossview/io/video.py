@@ -105,8 +105,10 @@ def read_frame(path: str | Path) -> np.ndarray:
 
 def write_video(path: str | Path, frames: Iterator[np.ndarray] | list[np.ndarray], fps: float = 30.0,
                 crf: int = 23) -> Path:
-    """H.264 MP4 from BGR frames (the synthetic city's ground video), atomically."""
+    """H.264 MP4 from BGR frames (the synthetic city's ground video), atomically.
+    Even width and height (YUV 4:2:0); the same frames always give the same file."""
     import av
+    import cv2
     from fractions import Fraction
 
     from crossview.io.atomic import atomic_path
@@ -115,13 +117,19 @@ def write_video(path: str | Path, frames: Iterator[np.ndarray] | list[np.ndarray
         container = av.open(str(tmp), mode="w", format="mp4")
         stream = None
         try:
-            for img in frames:
+            for i, img in enumerate(frames):
                 if stream is None:
                     stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
                     stream.width, stream.height = img.shape[1], img.shape[0]
                     stream.pix_fmt = "yuv420p"
                     stream.options = {"crf": str(crf), "preset": "veryfast"}
-                frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="bgr24")
+                    stream.codec_context.thread_count = 1
+                # OpenCV converts to YUV 4:2:0, not PyAV: its swscale bgr24 -> yuv420p path gave
+                # different bitstreams for the same frames run to run, so two `crossview synth`
+                # runs wrote different videos and the ground results tracked on them differed
+                frame = av.VideoFrame.from_ndarray(cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_BGR2YUV_I420),
+                                                   format="yuv420p")
+                frame.pts = i
                 for packet in stream.encode(frame):
                     container.mux(packet)
             if stream is not None:
