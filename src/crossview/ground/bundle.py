@@ -27,9 +27,10 @@ class BAResult:
 def adjust(smap: SlamMap, K: Intrinsics, variable: list[int], *, fixed: list[int] | None = None,
            refine_focal: bool = True, refine_pp: bool = True, refine_dist: bool = True,
            loss: str = "cauchy", loss_scale_px: float = 1.0, max_iterations: int = 30,
-           outlier_px: float = 4.0, min_obs: int = 2, model: str = "RADIAL") -> BAResult:
+           outlier_px: float | None = 4.0, min_obs: int = 2, model: str = "RADIAL") -> BAResult:
     """Adjust the keyframes `variable` and every point they see; the other keyframes
-    observing those points enter fixed (plus `fixed`). Updates smap in place."""
+    observing those points enter fixed (plus `fixed`). Updates smap in place; then
+    drops the observations reprojecting beyond `outlier_px` (None: keeps them all)."""
     import pycolmap
 
     variable = sorted(set(variable))
@@ -86,7 +87,7 @@ def adjust(smap: SlamMap, K: Intrinsics, variable: list[int], *, fixed: list[int
         smap.keyframes[k].pose = SE3(pose.rotation.matrix(), np.asarray(pose.translation))
     for p, cp in colmap_pid.items():
         smap.xyz[p] = rec.points3D[cp].xyz
-    removed = remove_outliers(smap, K_new, list(colmap_pid), outlier_px)
+    removed = 0 if outlier_px is None else remove_outliers(smap, K_new, list(colmap_pid), outlier_px)
     cost = summary.ceres_summary if hasattr(summary, "ceres_summary") else summary
     return BAResult(K_new, n_obs, removed, float(getattr(cost, "initial_cost", 0.0)),
                     float(getattr(cost, "final_cost", 0.0)))

@@ -17,7 +17,7 @@ since the last) a full one, both self-calibrating.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -32,6 +32,7 @@ BRIDGE_SPEED_FRAMES = 10    # dead reckoning keeps the velocity of the last this
 PLAUSIBLE_STEPS = 10        # the plausible jump of a frame scales with the median step of this many
 LINK_FRAMES = 15            # dead reckoning into a new segment: the baseline of its link scale
 MAX_TURN_DEG = 30.0         # per frame: the synthetic drive turns corners at ~16 deg per frame
+CORNER_SCALE = (0.5, 1.1)   # plausible radial scale 1 + k1 r^2 + k2 r^4 at the image corner
 
 
 @dataclass
@@ -57,6 +58,14 @@ def _rgb_at(bgr: np.ndarray, kp: np.ndarray) -> np.ndarray:
     r = np.clip(np.round(kp[:, 1]).astype(int), 0, bgr.shape[0] - 1)
     c = np.clip(np.round(kp[:, 0]).astype(int), 0, bgr.shape[1] - 1)
     return bgr[r, c, ::-1].copy()
+
+
+def plausible_lens(K: Intrinsics) -> bool:
+    """Radial scale between CORNER_SCALE everywhere out to the image corner."""
+    rc2 = max(((x - K.cx) / K.fx) ** 2 + ((y - K.cy) / K.fy) ** 2 for x in (0, K.width) for y in (0, K.height))
+    r2 = np.linspace(0.0, rc2, 16)
+    s = 1 + K.k1 * r2 + K.k2 * r2 * r2
+    return bool(np.all((s >= CORNER_SCALE[0]) & (s <= CORNER_SCALE[1])))
 
 
 def _angle_deg(R: np.ndarray) -> float:
@@ -307,12 +316,18 @@ class Tracker:
         self.since_kf += 1
         need_kf = (fallback or len(pids) < self.cfg.keyframe_min_ratio * self.ref_kf_tracked
                    or self.since_kf >= self.cfg.keyframe_max_gap)
+        f_prev, p_prev = self.last[-1]
         if need_kf and self.since_kf >= self.cfg.keyframe_min_gap or fallback:
             k = self._new_kf(obs, pose)
             smap.add_observations(k, pids, rows)
             self._triangulate(k)
             self._cull(k)
             self._bundle(k)
+            # The BA moves the map (a full BA shifts its newest end by metres): the previous
+            # frame keeps its motion to this one, or the velocity model predicts the next
+            # frame that far off. On the medium city that left 80 matches for two frames
+            # after the full BA at keyframe 343, a keyframe 9 steps ahead, and half the scale.
+            p_prev = p_prev.compose(pose.inverse()).compose(smap.keyframes[k].pose)
             pose = smap.keyframes[k].pose
             self.ref_kf_tracked = int((smap.keyframes[k].pids >= 0).sum())
             self.since_kf = 0
@@ -321,9 +336,8 @@ class Tracker:
         else:
             self._record(obs, pose, len(smap.keyframes) - 1, False, pids, obs.kp[rows])
             status = "tracked"
-        f_prev, p_prev = self.last[-1]
         self.steps = (self.steps + [np.linalg.norm(pose.center - p_prev.center) / max(1, obs.frame - f_prev)])[-PLAUSIBLE_STEPS:]
-        self.last = [self.last[-1], (obs.frame, pose)]
+        self.last = [(f_prev, p_prev), (obs.frame, pose)]
         return status
 
     def _frame_rotation(self, prev: _Obs | None, obs: _Obs) -> np.ndarray | None:
@@ -453,10 +467,10 @@ class Tracker:
                   refine_dist=calib and b.refine_distortion, loss=b.loss, loss_scale_px=b.loss_scale_px,
                   max_iterations=max_iterations, outlier_px=2 * self.thr)
         if final and calib and b.refine_principal_point and self._focal_observable():
-            res = bundle.adjust(smap, self.K, list(range(nk)), refine_pp=True, **kw)
+            res = self._self_calibrating(self.K, refine_pp=True, **kw)
             if b.refine_distortion:
                 saved = (self.K, smap.xyz.copy(), [kf.pose for kf in smap.keyframes])
-                res2 = bundle.adjust(smap, res.K, list(range(nk)), refine_pp=True, model="OPENCV", **kw)
+                res2 = self._self_calibrating(res.K, refine_pp=True, model="OPENCV", **kw)
                 if abs(res2.K.fx - res2.K.fy) < 0.005 * res2.K.fx:
                     res = res2
                 else:
@@ -464,12 +478,33 @@ class Tracker:
                     for kf, p in zip(smap.keyframes, saved[2]):
                         kf.pose = p
         else:
-            res = bundle.adjust(smap, self.K, list(range(nk)), refine_pp=False, **kw)
+            res = self._self_calibrating(self.K, refine_pp=False, **kw)
         self.K = res.K
         self.seg.full_bas += 1
         self.stats["full_ba"] += 1
         log.debug("full BA %d keyframes: fx %.1f k1 %.3f, cost %.3g -> %.3g", nk, self.K.fx,
                   self.K.k1, res.initial_cost, res.final_cost)
+
+    def _self_calibrating(self, K: Intrinsics, *, outlier_px: float, **kw) -> bundle.BAResult:
+        """Full BA with self-calibration. A lens model no lens has is never kept (radial
+        scale at the image corner outside CORNER_SCALE: video cameras are barrel or
+        mildly pincushion): the BA is redone with the intrinsics fixed. Under forward
+        motion a radial warp about the focus of expansion trades against depth, and the
+        small city's first 10 keyframes drove k1 to +1.1, then +24 (truth -0.26):
+        tracking was lost 12 times."""
+        smap = self.seg.smap
+        nk = len(smap.keyframes)
+        xyz0, poses0 = smap.xyz.copy(), [kf.pose for kf in smap.keyframes]
+        res = bundle.adjust(smap, K, list(range(nk)), outlier_px=None, **kw)
+        if not plausible_lens(res.K):
+            log.debug("self-calibration diverged (k1 %.2f k2 %.2f): intrinsics kept", res.K.k1, res.K.k2)
+            smap.xyz[:] = xyz0
+            for kf, p in zip(smap.keyframes, poses0):
+                kf.pose = p
+            kw = dict(kw, refine_focal=False, refine_pp=False, refine_dist=False)
+            res = bundle.adjust(smap, K, list(range(nk)), outlier_px=None, **kw)
+        removed = bundle.remove_outliers(smap, res.K, smap.points_of(list(range(nk))).tolist(), outlier_px)
+        return replace(res, removed=removed)
 
     # -- bookkeeping ------------------------------------------------------------------------
     def _record(self, obs: _Obs, pose: SE3, ref_kf: int, is_kf: bool, pids=None, px=None) -> None:
