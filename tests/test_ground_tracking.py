@@ -20,6 +20,7 @@ from crossview.executor import Executor  # noqa: E402
 from crossview.ground import features, frames as frame_checks  # noqa: E402
 from crossview.ground.finalize import segment_poses  # noqa: E402
 from crossview.ground.tracker import Tracker  # noqa: E402
+from crossview.geometry.pinhole import Intrinsics  # noqa: E402
 from crossview.io.colmap import read_colmap_model  # noqa: E402
 from crossview.io.pointcloud import read_las  # noqa: E402
 from crossview.io.trajectory import read_tum  # noqa: E402
@@ -153,3 +154,49 @@ def test_one_glitched_pose_does_not_make_the_next_frame_implausible():
     assert not tr._plausible(at(74.0), 207)                  # a real jump still is not
     tr.steps = []
     assert not tr._plausible(at(69.085), 207)                # what the last step alone said
+
+
+def test_tracking_continues_through_a_ba_that_moves_the_map(corridor):
+    """A full BA moves the whole map (its gauge drifts: the newest end by metres on the
+    medium city). The velocity model must not see that as motion: there, two frames
+    after such a BA kept 80 of 600 matches and the scale halved from then on."""
+    from crossview.geometry.transforms import SE3, rotation_from_axis_angle
+
+    imgs, poses = corridor
+    tr = Tracker(K_SCENE, _cfg().ground)
+    plain_bundle = tr._bundle
+    T = SE3(rotation_from_axis_angle(np.array([0.0, np.radians(0.3), 0.0])), np.array([1.0, 0.0, -2.0]))
+
+    def moving_bundle(k):
+        plain_bundle(k)
+        if k == 4:                  # world_new = T(world_old): the same map, another frame
+            smap = tr.seg.smap
+            for kf in smap.keyframes:
+                kf.pose = kf.pose.compose(T.inverse())
+            smap.xyz[:smap.n] = T.apply(smap.xyz[:smap.n])
+
+    tr._bundle = moving_bundle
+    for i, im in enumerate(imgs):
+        tr.feed(i, i / 30, cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), im)
+    assert len(tr.seg.smap.keyframes) > 5
+    assert tr.stats["fallbacks"] == 0 and tr.stats["lost"] == 0
+    matched = [len(t.pids) for t in tr.seg.tracks if not t.is_keyframe][2:]     # after the init's frames
+    assert min(matched) > 0.7 * np.median(matched)
+    segs = tr.finish()
+    fp = segment_poses(segs[0], tr.K)
+    c = np.array([p.pose.center for p in fp])
+    ref = np.array([poses[p.frame].center for p in fp])
+    assert len(segs) == 1 and len(fp) == N
+    assert ate(c, ref)["rmse_m"] < 0.03 * np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()
+
+
+def test_plausible_lens():
+    from dataclasses import replace
+
+    from crossview.ground.tracker import plausible_lens
+
+    assert plausible_lens(K_SCENE)
+    small_city = Intrinsics(480, 300, 246.3, 246.5, 242.7, 147.4, -0.26, 0.075)
+    assert plausible_lens(small_city)
+    assert not plausible_lens(replace(small_city, k1=0.95, k2=0.0))     # where its first BAs went
+    assert not plausible_lens(replace(small_city, k1=-0.9, k2=0.0))     # the image folds over

@@ -164,10 +164,9 @@ def test_demo_runs_what_exists_and_names_the_rest(synth_ws):
     # registration was once 82 m off with every stage "ran").
     m = json.loads((root / "evaluation" / "metrics.json").read_text())
     assert m["satellite"]["completeness"] > 0.4
-    # ATE bound loosened from 2 % to 10 % on 2026-12-15: ground on the small city is not
-    # reproducible between runs (0.87 %, 2.6 %, 4.5 %, 8.8 % on the same code) -- an open
-    # bug of issue #5; this bound still catches a broken tracker
-    assert m["ground"]["ate_pct"] < 10.0 and m["ground"]["frames_registered"] >= 0.95 * m["ground"]["frames"]
+    # the synthetic video is reproducible now (it was not: 0.9-8.8 % between demo runs);
+    # its ground ATE is 0.62 % and was 22 % before the self-calibration guard
+    assert m["ground"]["ate_pct"] < 2.0 and m["ground"]["frames_registered"] >= 0.95 * m["ground"]["frames"]
     assert m["registration"]["rmse_in_dsm_frame_m"] < 6.0
     assert m["mesh"]["fscore_in_dsm_frame"] > 0.3
     assert m["texture"]["textured_face_ratio"] > 0.9
