@@ -78,6 +78,10 @@ def adjust(smap: SlamMap, K: Intrinsics, variable: list[int], *, fixed: list[int
     options.ceres.loss_function_scale = loss_scale_px
     options.ceres.solver_options.max_num_iterations = max_iterations
     options.ceres.solver_options.num_threads = 1
+    # COLMAP switches to iterative Schur above 1000 images; a video's map is banded (each
+    # keyframe sees its neighbours), so sparse Cholesky stays cheap: 4x faster at 434
+    # keyframes when forced either way, and the medium drive has 1093
+    options.ceres.max_num_images_direct_sparse_cpu_solver = 100_000
     ba = pycolmap.create_default_bundle_adjuster(options, config, rec)
     summary = ba.solve()
 
