@@ -163,7 +163,7 @@ def test_tracking_continues_through_a_ba_that_moves_the_map(corridor):
     from crossview.geometry.transforms import SE3, rotation_from_axis_angle
 
     imgs, poses = corridor
-    tr = Tracker(K_SCENE, _cfg().ground)
+    tr = Tracker(K_SCENE, _cfg(keyframe_min_gap=3).ground)     # keyframe 4 early in the 30 frames
     plain_bundle = tr._bundle
     T = SE3(rotation_from_axis_angle(np.array([0.0, np.radians(0.3), 0.0])), np.array([1.0, 0.0, -2.0]))
 

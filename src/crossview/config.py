@@ -119,7 +119,7 @@ class GroundConfig(_Section):
     search_window_px: float = Field(20.0, gt=0, description="projection-guided search radius")
     min_tracked: int = Field(50, ge=6, description="below this a frame falls back to PnP-RANSAC")
     keyframe_min_ratio: float = Field(0.9, gt=0, le=1, description="new keyframe when tracked/ref below this")
-    keyframe_min_gap: int = Field(3, ge=1, description="frames between keyframes at least (unless tracking fails)")
+    keyframe_min_gap: int = Field(5, ge=1, description="frames between keyframes at least (unless tracking fails)")
     keyframe_max_gap: int = Field(10, ge=2, description="new keyframe at the latest after this many frames")
     sharp_turn_deg: float = Field(6.0, gt=0, description="frame-to-frame rotation above which tracking is "
                                   "bridged by dead reckoning and a new segment starts")
