@@ -200,3 +200,29 @@ def test_plausible_lens():
     assert plausible_lens(small_city)
     assert not plausible_lens(replace(small_city, k1=0.95, k2=0.0))     # where its first BAs went
     assert not plausible_lens(replace(small_city, k1=-0.9, k2=0.0))     # the image folds over
+
+
+def test_the_parallax_gate_does_not_pull_new_points_near():
+    """Keyframes 1.5 m apart driving forward, points 5-60 m ahead, 0.7 px noise. A point
+    is kept when its *measured* ray angle passes the gate, so a high gate keeps the
+    points whose noise widened the angle: too near, by 3.5 % on average at 0.5 deg. The
+    next keyframe's PnP on those points then underestimates the motion; on the medium
+    city the scale shrank 27 % over 1000 frames at 0.5 deg, 14 % at the default."""
+    from crossview.geometry.transforms import SE3
+    from crossview.ground import twoview
+
+    K = Intrinsics(480, 300, 246.0, 246.0, 240.0, 150.0, 0.0, 0.0, 0.0, 0.0)
+    rng = np.random.default_rng(0)
+    n = 20000
+    Z = rng.uniform(5, 60, n)
+    X = np.c_[rng.uniform(-0.9, 0.9, n) * Z, rng.uniform(-0.27, 0.27, n) * Z, Z]
+    pa, pb = SE3(np.eye(3), np.zeros(3)), SE3(np.eye(3), np.array([0.0, 0.0, -1.5]))
+    px_a = K.project_cam(pa.apply(X)) + rng.normal(0, 0.7, (n, 2))
+    px_b = K.project_cam(pb.apply(X)) + rng.normal(0, 0.7, (n, 2))
+    seen = K.in_image(px_a) & K.in_image(px_b)
+    gate = Config().ground.triangulation_min_parallax_deg
+    Xe, ok = twoview.triangulate(K, pa, pb, px_a[seen], px_b[seen], max_px=3.0, min_parallax_deg=gate)
+    log_ratio = np.log(Xe[ok, 2] / X[seen][ok, 2])
+    assert ok.mean() > 0.95
+    assert abs(np.median(log_ratio)) < 0.005
+    assert abs(np.mean(np.clip(log_ratio, -1, 1))) < 0.015

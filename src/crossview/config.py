@@ -116,6 +116,9 @@ class GroundConfig(_Section):
     n_features: int = Field(3000, ge=100)
     focal_guess_px: float | None = Field(None, gt=0, description="default: EXIF, else 0.5 x image width (90 deg HFOV)")
     init_min_parallax_deg: float = Field(1.0, gt=0)
+    triangulation_min_parallax_deg: float = Field(0.02, ge=0, le=10, description="new map points need this "
+                                                  "ray angle; a high gate keeps the points whose noise made the angle "
+                                                  "larger, i.e. too near, and the scale shrinks")
     search_window_px: float = Field(20.0, gt=0, description="projection-guided search radius")
     min_tracked: int = Field(50, ge=6, description="below this a frame falls back to PnP-RANSAC")
     keyframe_min_ratio: float = Field(0.9, gt=0, le=1, description="new keyframe when tracked/ref below this")

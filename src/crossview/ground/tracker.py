@@ -414,7 +414,7 @@ class Tracker:
             if len(qa) == 0:
                 continue
             X, ok = twoview.triangulate(self.K, ref.pose, cur.pose, ref.kp[ra[qa]], cur.kp[rb[qb]],
-                                        max_px=self.thr * 1.5, min_parallax_deg=0.5)
+                                        max_px=self.thr * 1.5, min_parallax_deg=self.cfg.triangulation_min_parallax_deg)
             if ok.sum():
                 smap.add_points(X[ok], cur.desc[rb[qb[ok]]], cur.rgb[rb[qb[ok]]], j, ra[qa[ok]], k, rb[qb[ok]])
                 made += int(ok.sum())
