@@ -183,7 +183,8 @@ class Tracker:
             return "init: reference"
         a, b = features.ratio_match(self.ref.desc, obs.desc, ratio=0.8)
         res = twoview.initialize(self.K, self.ref.kp[a], obs.kp[b], ransac_px=self.thr,
-                                 min_parallax_deg=self.cfg.init_min_parallax_deg) if len(a) >= 50 else None
+                                 min_parallax_deg=self.cfg.init_min_parallax_deg,
+                                 point_min_parallax_deg=self.cfg.triangulation_min_parallax_deg) if len(a) >= 50 else None
         if res is None:
             self.pending.append(obs)
             if len(self.pending) > 40:          # the reference is too old (or a rotation): move it on

@@ -40,10 +40,12 @@ def triangulate(K: Intrinsics, pa: SE3, pb: SE3, px_a: np.ndarray, px_b: np.ndar
     return X, ok
 
 
-def initialize(K: Intrinsics, px_a: np.ndarray, px_b: np.ndarray, *, ransac_px: float, min_parallax_deg: float
-               ) -> tuple[SE3, np.ndarray, np.ndarray] | None:
+def initialize(K: Intrinsics, px_a: np.ndarray, px_b: np.ndarray, *, ransac_px: float, min_parallax_deg: float,
+               point_min_parallax_deg: float = 0.02) -> tuple[SE3, np.ndarray, np.ndarray] | None:
     """Relative pose of b (a = identity) and triangulated points from matches;
-    None when the geometry is too weak (too few inliers, too little parallax)."""
+    None when the geometry is too weak (too few inliers, median ray angle under
+    `min_parallax_deg`). Points are kept down to `point_min_parallax_deg`: a higher gate
+    on each point keeps the ones whose noise widened their angle, too near."""
     if len(px_a) < 50:
         return None
     xa, xb = normalized(K, px_a), normalized(K, px_b)
@@ -56,7 +58,7 @@ def initialize(K: Intrinsics, px_a: np.ndarray, px_b: np.ndarray, *, ransac_px: 
         return None
     pb = SE3(R, t.ravel())
     X, ok = triangulate(K, SE3(np.eye(3), np.zeros(3)), pb, px_a, px_b, max_px=2 * ransac_px,
-                        min_parallax_deg=min_parallax_deg * 0.25)
+                        min_parallax_deg=point_min_parallax_deg)
     ok &= mask2.ravel() > 0
     if ok.sum() < 40:
         return None
