@@ -192,12 +192,15 @@ def main(args) -> int:
     def _stop(signum, frame):
         raise KeyboardInterrupt
 
-    previous = signal.signal(signal.SIGTERM, _stop)
+    # SIGINT too: a process started in the background by a shell without job control
+    # inherits SIGINT ignored, and Python then never raises KeyboardInterrupt
+    previous = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         server.serve_forever(poll_interval=0.25)
     except KeyboardInterrupt:
         print("stopped", file=sys.stderr, flush=True)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
         server.server_close()
     return 0
