@@ -65,7 +65,7 @@ def served(tmp_path_factory):
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
-            out, err = proc.communicate(timeout=30)   # generous: a loaded machine is slow to exit
+            out, err = proc.communicate(timeout=5)
         except subprocess.TimeoutExpired:
             proc.kill()
             raise
@@ -129,7 +129,7 @@ def test_index_page_and_report_fallback(tmp_path):
         assert status == 302 and headers["Location"] == "/evaluation/report.html"
     finally:
         proc.send_signal(signal.SIGINT)     # Ctrl-C
-        out, err = proc.communicate(timeout=30)   # generous: a loaded machine is slow to exit
+        out, err = proc.communicate(timeout=5)
     assert proc.returncode == 0 and "Traceback" not in err
 
 

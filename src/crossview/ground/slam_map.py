@@ -99,6 +99,17 @@ class SlamMap:
                     self.keyframes[kf].pids[r] = -1
             self.obs[pid] = {}
 
+    def geometry(self) -> tuple[np.ndarray, list]:
+        """Point positions and keyframe poses, to restore after a rejected adjustment
+        (observations removed meanwhile stay removed)."""
+        return self.xyz.copy(), [kf.pose for kf in self.keyframes]
+
+    def restore_geometry(self, saved: tuple[np.ndarray, list]) -> None:
+        xyz, poses = saved
+        self.xyz[:len(xyz)] = xyz
+        for kf, pose in zip(self.keyframes, poses):
+            kf.pose = pose
+
     def points_of(self, kf_indices) -> np.ndarray:
         """Alive map points observed by any of the keyframes."""
         ids = [k.pids[k.pids >= 0] for k in (self.keyframes[i] for i in kf_indices)]

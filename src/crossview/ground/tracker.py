@@ -470,14 +470,12 @@ class Tracker:
         if final and calib and b.refine_principal_point and self._focal_observable():
             res = self._self_calibrating(self.K, refine_pp=True, **kw)
             if b.refine_distortion:
-                saved = (self.K, smap.xyz.copy(), [kf.pose for kf in smap.keyframes])
+                saved = smap.geometry()
                 res2 = self._self_calibrating(res.K, refine_pp=True, model="OPENCV", **kw)
                 if abs(res2.K.fx - res2.K.fy) < 0.005 * res2.K.fx:
                     res = res2
                 else:
-                    smap.xyz[:] = saved[1]
-                    for kf, p in zip(smap.keyframes, saved[2]):
-                        kf.pose = p
+                    smap.restore_geometry(saved)
         else:
             res = self._self_calibrating(self.K, refine_pp=False, **kw)
         self.K = res.K
@@ -495,13 +493,11 @@ class Tracker:
         tracking was lost 12 times."""
         smap = self.seg.smap
         nk = len(smap.keyframes)
-        xyz0, poses0 = smap.xyz.copy(), [kf.pose for kf in smap.keyframes]
+        saved = smap.geometry()
         res = bundle.adjust(smap, K, list(range(nk)), outlier_px=None, **kw)
         if not plausible_lens(res.K):
             log.debug("self-calibration diverged (k1 %.2f k2 %.2f): intrinsics kept", res.K.k1, res.K.k2)
-            smap.xyz[:] = xyz0
-            for kf, p in zip(smap.keyframes, poses0):
-                kf.pose = p
+            smap.restore_geometry(saved)
             kw = dict(kw, refine_focal=False, refine_pp=False, refine_dist=False)
             res = bundle.adjust(smap, K, list(range(nk)), outlier_px=None, **kw)
         removed = bundle.remove_outliers(smap, res.K, smap.points_of(list(range(nk))).tolist(), outlier_px)

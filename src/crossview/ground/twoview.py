@@ -41,7 +41,7 @@ def triangulate(K: Intrinsics, pa: SE3, pb: SE3, px_a: np.ndarray, px_b: np.ndar
 
 
 def initialize(K: Intrinsics, px_a: np.ndarray, px_b: np.ndarray, *, ransac_px: float, min_parallax_deg: float,
-               point_min_parallax_deg: float = 0.02) -> tuple[SE3, np.ndarray, np.ndarray] | None:
+               point_min_parallax_deg: float) -> tuple[SE3, np.ndarray, np.ndarray] | None:
     """Relative pose of b (a = identity) and triangulated points from matches;
     None when the geometry is too weak (too few inliers, median ray angle under
     `min_parallax_deg`). Points are kept down to `point_min_parallax_deg`: a higher gate
