@@ -110,3 +110,35 @@ def test_too_few_segments_with_gps_fall_back_to_gps_and_icp(small_ws, tmp_path):
     from crossview.evaluation.stage import evaluate_registration
 
     assert evaluate_registration(ws)["rmse_m"] < 5.0
+
+
+def _with_config(small_ws, root, **registration):
+    import yaml
+
+    shutil.copytree(small_ws.root, root, ignore=shutil.ignore_patterns("registration"))
+    cfg = yaml.safe_load((root / "config.yaml").read_text()) or {}
+    cfg.setdefault("registration", {}).update(registration)
+    (root / "config.yaml").write_text(yaml.safe_dump(cfg))
+    return Workspace(root)
+
+
+def test_no_facades_with_gps_fall_back_to_gps_and_icp(small_ws, tmp_path):
+    """A ground cloud without façade segments (here: the size threshold above every
+    wall) still registers through its GPS track, and says so."""
+    ws = _with_config(small_ws, tmp_path / "ws", min_segment_points=10 ** 9)
+    rep = _run(ws)
+    assert rep.counts["segments_total"] == 0
+    assert rep.counts["method"] == "gps + icp (no building-boundary match)"
+    doc = json.loads(ws.registration("transforms.json").read_text())
+    assert doc["segments"] == [] and doc["applied_sim3"] is not None
+    from crossview.evaluation.stage import evaluate_registration
+
+    assert evaluate_registration(ws)["rmse_m"] < 5.0
+
+
+def test_no_facades_without_gps_is_an_input_error(small_ws, tmp_path):
+    ws = _with_config(small_ws, tmp_path / "ws", min_segment_points=10 ** 9)
+    ws.gps_path.unlink()
+    with pytest.raises(InputError, match="no building façades"):
+        _run(ws)
+    assert not ws.registration("transforms.json").exists()

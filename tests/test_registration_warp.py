@@ -129,7 +129,7 @@ def test_distance_map_nearest():
 def test_segment_arc_is_where_its_points_were_seen():
     """A building passed twice sits at the arc length of the cameras that saw it,
     not at the nearest point of the path (which may be on the other pass)."""
-    from crossview.registration.stage import _segment_arcs
+    from crossview.registration.boundary import _segment_arcs
 
     path = np.c_[np.r_[np.linspace(0, 100, 101), np.linspace(100, 0, 101)],
                  np.r_[np.zeros(101), np.full(101, 2.0)]]

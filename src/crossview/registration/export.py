@@ -73,39 +73,48 @@ def write_ground_geojson(path: Path, boundaries: list[np.ndarray], chosen: dict[
     return write_json(path, {"type": "FeatureCollection", "features": feats})
 
 
-def transforms_document(lf, seg, boundaries, hyp, searched, mrf, chosen, errors, matched, anchor_s, anchor_seg,
-                        anchor_keep, vfit, scale_source: str, stats, sigma_m: float) -> dict:
+def transforms_document(lf, seg, boundaries, b, scale_source: str, sigma_m: float, method: str,
+                        used: Sim3 | None) -> dict:
     """Everything needed to redo the mapping: levelled frame, segments, hypotheses,
-    the MRF's choice and the refined per-segment Sim2 with its vertical offset."""
-    anchor_of = {int(i): (float(s), bool(k)) for i, s, k in zip(anchor_seg, anchor_s, anchor_keep)}
-    node_of = {int(i): n for n, i in enumerate(searched)}
+    the MRF's choice and the refined per-segment Sim2 with its vertical offset
+    (`b`, a boundary.BoundaryResult, None when the boundaries gave nothing); `used`
+    is the single transform applied instead when the method fell back to GPS + ICP."""
+    anchor_of = {} if b is None else {int(i): (float(s), bool(k))
+                                      for i, s, k in zip(b.anchor_segments, b.anchor_s, b.keep)}
+    node_of = {} if b is None else {int(i): n for n, i in enumerate(b.searched)}
     segs = []
     for i in range(seg.count):
         entry = {"id": i, "centroid_levelled": seg.centroids[i].tolist(), "points": int(seg.point_counts[i]),
-                 "boundary_cells": int(len(boundaries[i])), "hypotheses": int((hyp.segment == i).sum()),
-                 "matched": i in matched}
-        if i in chosen:
-            T = chosen[i]
+                 "boundary_cells": int(len(boundaries[i])),
+                 "hypotheses": 0 if b is None else int((b.hyp.segment == i).sum()),
+                 "matched": b is not None and i in b.matched}
+        if b is not None and i in b.chosen:
+            T = b.chosen[i]
             s_arc, is_anchor = anchor_of.get(i, (None, False))
             dz = None
-            if s_arc is not None and len(vfit.samples_s):
+            if s_arc is not None and len(b.vfit.samples_s):
                 from crossview.registration.trajectory_warp import smooth_along
 
-                dz = float(smooth_along(np.array([s_arc]), vfit.samples_s, vfit.samples_dz,
-                                        np.ones(len(vfit.samples_s)), sigma_m)[0])
-            entry.update(label=int(mrf.assign[node_of[i]]) if i in node_of else None, sim2=T.to_dict(), scale=T.s,
-                         vertical_offset_m=dz, mean_error_m=errors[i], arc_length_m=s_arc, anchor=is_anchor)
+                dz = float(smooth_along(np.array([s_arc]), b.vfit.samples_s, b.vfit.samples_dz,
+                                        np.ones(len(b.vfit.samples_s)), sigma_m)[0])
+            entry.update(label=int(b.mrf.assign[node_of[i]]) if i in node_of else None, sim2=T.to_dict(),
+                         scale=T.s, vertical_offset_m=dz, mean_error_m=b.errors[i], arc_length_m=s_arc,
+                         anchor=is_anchor)
         segs.append(entry)
+    hyp = [] if b is None else [
+        {"segment": int(b.hyp.segment[k]), "target": int(b.hyp.target[k]), "theta_rad": float(b.hyp.theta[k]),
+         "t": b.hyp.t[k].tolist(), "error_m": float(b.hyp.error_m[k]),
+         "radius_error_m": float(b.hyp.radius_error_m[k])} for k in range(len(b.hyp))]
     return {
+        "method": method,
+        "applied_sim3": None if used is None else used.to_dict(),
         "level_frame": {"origin": lf.origin.tolist(), "B": lf.B.tolist(), "scale": lf.scale,
                         "scale_source": scale_source, "sim3": lf.sim3().to_dict()},
         "convention": "map_xy = s R(theta) levelled_xy + t; map_z = s levelled_z + vertical_offset; "
-                      "levelled = level_frame.sim3(ground)",
-        "search": {"evaluated": stats.evaluated, "seconds": stats.seconds, "per_second": stats.per_second},
-        "mrf": {"energy": mrf.energy, "h": mrf.h},
+                      "levelled = level_frame.sim3(ground); with applied_sim3, map = applied_sim3(ground)",
+        "search": None if b is None else {"evaluated": b.stats.evaluated, "seconds": b.stats.seconds,
+                                          "per_second": b.stats.per_second},
+        "mrf": None if b is None else {"energy": b.mrf.energy, "h": b.mrf.h},
         "segments": segs,
-        "hypotheses": [{"segment": int(hyp.segment[k]), "target": int(hyp.target[k]),
-                        "theta_rad": float(hyp.theta[k]), "t": hyp.t[k].tolist(),
-                        "error_m": float(hyp.error_m[k]), "radius_error_m": float(hyp.radius_error_m[k])}
-                       for k in range(len(hyp))],
+        "hypotheses": hyp,
     }
