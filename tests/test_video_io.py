@@ -75,3 +75,21 @@ def test_same_frames_give_the_same_file(tmp_path):
     assert [p.wait(timeout=120) for p in procs] == [0] * 4
     data = [p.read_bytes() for p in paths]
     assert all(d == data[0] for d in data[1:])
+
+
+def test_video_bytes_do_not_depend_on_heap_contents(tmp_path):
+    # The synthetic ground video still changed between `crossview synth` runs of
+    # identical frames: x264's AVX-512 macroblock-tree code reads heap memory it never
+    # wrote, and in the generator that memory held whatever the run's Dask messages had
+    # left. Processes that only encode start from the same heap, so the test above
+    # agrees either way; MALLOC_PERTURB_ makes glibc fill new allocations with a chosen
+    # byte, which exposes the dependence (on a CPU with AVX-512; elsewhere it passes).
+    import os
+    import subprocess
+    import sys
+
+    paths = [tmp_path / f"v{k}.mp4" for k in (1, 200)]
+    for k, p in zip((1, 200), paths):
+        env = {**os.environ, "MALLOC_PERTURB_": str(k)}
+        subprocess.run([sys.executable, "-c", _WRITE_ONE, str(p)], env=env, check=True, timeout=120)
+    assert paths[0].read_bytes() == paths[1].read_bytes()

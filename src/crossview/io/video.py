@@ -104,7 +104,7 @@ def read_frame(path: str | Path) -> np.ndarray:
 
 
 def write_video(path: str | Path, frames: Iterator[np.ndarray] | list[np.ndarray], fps: float = 30.0,
-                crf: int = 23) -> Path:
+                crf: int = 22) -> Path:
     """H.264 MP4 from BGR frames (the synthetic city's ground video), atomically.
     Even width and height (YUV 4:2:0); the same frames always give the same file."""
     import av
@@ -122,7 +122,11 @@ def write_video(path: str | Path, frames: Iterator[np.ndarray] | list[np.ndarray
                     stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
                     stream.width, stream.height = img.shape[1], img.shape[0]
                     stream.pix_fmt = "yuv420p"
-                    stream.options = {"crf": str(crf), "preset": "veryfast"}
+                    # mbtree off: x264's AVX-512 macroblock-tree code reads heap memory it never
+                    # wrote, so the first GOP's bitstream followed whatever the process's heap
+                    # held (the synthetic video differed between generations of the same
+                    # frames). Without it crf 23 loses 0.8 dB; crf 22 gives it back, same size.
+                    stream.options = {"crf": str(crf), "preset": "veryfast", "mbtree": "0"}
                     stream.codec_context.thread_count = 1
                 # OpenCV converts to YUV 4:2:0, not PyAV: its swscale bgr24 -> yuv420p path gave
                 # different bitstreams for the same frames run to run, so two `crossview synth`
