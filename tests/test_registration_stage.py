@@ -69,8 +69,9 @@ def test_register_refuses_a_dsm_without_buildings(small_ws, tmp_path):
     r = read_raster(ws.satellite("dsm.tif"), bands=1)
     flat = np.full(np.asarray(r.data).squeeze().shape, 200.0, np.float32)
     write_raster(ws.satellite("dsm.tif"), Raster(flat, r.transform, r.crs, float("nan"), ("height",)))
-    with pytest.raises(InputError, match="no buildings"):
+    with pytest.raises(InputError, match="no buildings") as err:
         _run(ws)
+    assert err.value.path.name == "dsm.tif"
     assert not ws.registration("transforms.json").exists()
 
 
@@ -126,19 +127,41 @@ def test_no_facades_with_gps_fall_back_to_gps_and_icp(small_ws, tmp_path):
     """A ground cloud without façade segments (here: the size threshold above every
     wall) still registers through its GPS track, and says so."""
     ws = _with_config(small_ws, tmp_path / "ws", min_segment_points=10 ** 9)
+    from crossview.geometry.transforms import Sim3
+    from crossview.io.trajectory import read_tum
+
     rep = _run(ws)
-    assert rep.counts["segments_total"] == 0
+    assert rep.counts["segments_total"] == 0 and "anchors" not in rep.counts
     assert rep.counts["method"] == "gps + icp (no building-boundary match)"
+    assert "façade" in rep.extra["boundary_failure"]
     doc = json.loads(ws.registration("transforms.json").read_text())
-    assert doc["segments"] == [] and doc["applied_sim3"] is not None
+    assert doc["method"] == rep.counts["method"]
+    # the transform recorded is the one the cameras moved by
+    _, ground = read_tum(ws.ground("trajectory.tum"))
+    _, utm = read_tum(ws.registration("trajectory_utm.tum"))
+    S = Sim3.from_dict(doc["applied_sim3"])
+    assert np.allclose(S.apply(np.array([p.t for p in ground])), [p.t for p in utm], atol=1e-6)
     from crossview.evaluation.stage import evaluate_registration
 
     assert evaluate_registration(ws)["rmse_m"] < 5.0
 
 
+def test_a_dsm_without_buildings_with_gps_falls_back_to_gps_and_icp(small_ws, tmp_path):
+    from crossview.io.raster import Raster, read_raster, write_raster
+
+    ws = _with_config(small_ws, tmp_path / "ws")
+    r = read_raster(ws.satellite("dsm.tif"), bands=1)
+    flat = np.full(np.asarray(r.data).squeeze().shape, 200.0, np.float32)
+    write_raster(ws.satellite("dsm.tif"), Raster(flat, r.transform, r.crs, float("nan"), ("height",)))
+    rep = _run(ws)
+    assert rep.counts["overview_segments"] == 0
+    assert rep.counts["method"] == "gps + icp (no building-boundary match)"
+
+
 def test_no_facades_without_gps_is_an_input_error(small_ws, tmp_path):
     ws = _with_config(small_ws, tmp_path / "ws", min_segment_points=10 ** 9)
     ws.gps_path.unlink()
-    with pytest.raises(InputError, match="no building façades"):
+    with pytest.raises(InputError, match="no building façades") as err:
         _run(ws)
+    assert err.value.path.name == "dense.las"
     assert not ws.registration("transforms.json").exists()

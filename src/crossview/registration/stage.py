@@ -240,10 +240,13 @@ def run(ctx) -> None:
                                              ndvi_threshold=cfg.ndvi_tree_threshold)
         dm = ls.distance_map(over.boundary, inp.transform) if over.count else None
     rep.counts["overview_segments"] = int(over.count)
+    gps_sim = _gps_similarity(inp)
+    no_buildings = "no buildings found in the DSM (top-hat, height and area thresholds)"
+    if over.count == 0 and gps_sim is None:
+        raise InputError(no_buildings, paths["dsm"])
 
     xyz = inp.ground.xyz
     centres = np.array([p.t for p in inp.poses_wc])
-    gps_sim = _gps_similarity(inp)
     with rep.phase("ground_buildings"):
         fac = _facades(inp, gps_sim, cfg, rep, log, paths["ground"])
     lf, seg, boundaries = fac.lf, fac.seg, fac.boundaries
@@ -252,7 +255,7 @@ def run(ctx) -> None:
     b: boundary.BoundaryResult | None = None
     try:
         if over.count == 0:
-            raise boundary.NoEvidence("no buildings found in the DSM (top-hat, height and area thresholds)", "dsm")
+            raise boundary.NoEvidence(no_buildings, "dsm")
         if seg.count == 0:
             raise boundary.NoEvidence("no building façades found in the ground cloud", "ground")
         prior = None
@@ -269,13 +272,15 @@ def run(ctx) -> None:
         # A drive past no wall, or walls that fit nothing, still has its GPS track:
         # the same fallback as for too few segments, rather than no result at all.
         log.warning("registration: %s: using the GPS track refined by point-to-plane ICP", e)
+        for k in ("anchors", "terrain_points", "vertical_reference"):
+            rep.counts.pop(k, None)     # a partial boundary result is not what is applied
         rep.counts["segments_matched"] = 0
         rep.extra["boundary_failure"] = str(e)
     frame_sim3 = b.frame_sim3 if b is not None else None
     matched = b.matched if b is not None else []
 
     icp_poses, S_icp = None, None
-    weak = len(matched) < cfg.min_matched_segments
+    weak = b is None or len(matched) < cfg.min_matched_segments
     gps_gap = None if b is None else _gps_disagreement(inp, centres, frame_sim3)
     if gps_gap is not None:
         rep.counts["gps_disagreement_m"] = round(gps_gap, 2)
@@ -377,4 +382,4 @@ def run(ctx) -> None:
                 np.savez_compressed(f, point_segment=seg.point_segment.astype(np.int32))
         write_json(ws.registration("transforms.json"), export.transforms_document(
             lf, seg, boundaries, b, "gps" if gps_sim is not None else "camera_height", cfg.blend_sigma_m,
-            rep.counts["method"], frame_sim3[0] if weak and gps_sim is not None else None))
+            rep.counts["method"], S_icp if rep.counts["method"].startswith("gps + icp") else None))
