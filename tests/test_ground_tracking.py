@@ -71,6 +71,7 @@ def test_tracker_registers_every_frame(corridor):
     ref = np.array([poses[p.frame].center for p in fp])
     path = np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()
     assert ate(c, ref)["rmse_m"] < 0.03 * path
+    assert tr.stats["flow_refined"] > 20 * N          # the flow refinement is on the tracked matches
 
 
 def _ws(tmp_path, imgs) -> Workspace:
@@ -226,3 +227,28 @@ def test_the_parallax_gate_does_not_pull_new_points_near():
     assert ok.mean() > 0.95
     assert abs(np.median(log_ratio)) < 0.005
     assert abs(np.mean(np.clip(log_ratio, -1, 1))) < 0.015
+
+
+def test_flow_refinement_recovers_a_subpixel_shift():
+    """Keypoints known to within a pixel, the image shifted by a known sub-pixel
+    amount: Lucas-Kanade puts them within a tenth of a pixel; a point whose
+    keypoint is far from where the flow goes is refused (another feature)."""
+    from crossview.ground import klt
+
+    img = frames(1)[0][0]
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+    shift = np.array([1.3, -0.7])
+    moved = cv2.warpAffine(gray, np.float64([[1, 0, shift[0]], [0, 1, shift[1]]]), gray.shape[::-1],
+                           flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    corners = cv2.goodFeaturesToTrack(gray, 80, 0.01, 8, blockSize=5).reshape(-1, 2).astype(np.float64)
+    inner = (corners[:, 0] > 20) & (corners[:, 0] < gray.shape[1] - 20) & (corners[:, 1] > 20) & \
+        (corners[:, 1] < gray.shape[0] - 20)
+    corners = corners[inner]
+    rng = np.random.default_rng(0)
+    start = corners + shift + rng.uniform(-0.8, 0.8, corners.shape)
+    start[0] += 6.0                      # a keypoint of some other feature
+    px, ok = klt.refine(gray, moved, corners, start)
+    assert not ok[0]
+    assert ok[1:].mean() > 0.9
+    err = np.linalg.norm(px[1:][ok[1:]] - (corners[1:][ok[1:]] + shift), axis=1)
+    assert np.median(err) < 0.1 and err.max() < 0.3

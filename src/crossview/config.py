@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -112,13 +112,19 @@ class DenseGroundConfig(_Section):
 class GroundConfig(_Section):
     frame_stride: int = Field(1, ge=1, description="use every n-th video frame")
     max_frames: int | None = Field(None, ge=2)
-    features: Literal["orb", "sift"] = "orb"
+    features: Literal["orb"] = Field("orb", description="the tracker's features (SIFT only in the pycolmap "
+                                     "baseline, `bench ground --baseline`)")
     n_features: int = Field(3000, ge=100)
     focal_guess_px: float | None = Field(None, gt=0, description="default: EXIF, else 0.5 x image width (90 deg HFOV)")
     init_min_parallax_deg: float = Field(1.0, gt=0)
     triangulation_min_parallax_deg: float = Field(0.02, ge=0, le=10, description="new map points need this "
                                                   "ray angle; a high gate keeps the points whose noise made the angle "
                                                   "larger, i.e. too near, and the scale shrinks")
+    triangulation_keyframes: list[Annotated[int, Field(ge=1)]] = Field(
+        [2, 1], min_length=1, description="new points are triangulated against the keyframes this many "
+        "back, the widest baseline first (8, 4, 2, 1 collapsed the small city's scale at its sharp corner)")
+    flow_refine: bool = Field(True, description="matched keypoints refined by Lucas-Kanade flow from the "
+                              "previous frame: one consistent offset per track instead of fresh detector noise")
     search_window_px: float = Field(20.0, gt=0, description="projection-guided search radius")
     min_tracked: int = Field(50, ge=6, description="below this a frame falls back to PnP-RANSAC")
     keyframe_min_ratio: float = Field(0.9, gt=0, le=1, description="new keyframe when tracked/ref below this")

@@ -4,13 +4,16 @@ init: a reference frame is matched to each new frame until the essential matrix
 gives enough inliers and parallax; the frames in between are then resected.
 tracking: the pose is predicted with a constant-velocity model, local map points
 are projected and matched inside a window around their prediction, the pose
-comes from PnP-RANSAC seeded with the prediction and a motion-only refinement.
+comes from PnP-RANSAC seeded with the prediction and a motion-only refinement,
+redone after optical flow from the previous frame has refined the matched
+keypoints (`klt`).
 A frame with too few matches falls back to brute-force matching against the last
 keyframes + PnP-RANSAC and becomes a keyframe; when that fails too the segment
 ends and a new one is initialized (never an exception).
 keyframes: when the tracked count drops below `keyframe_min_ratio` of the
 reference keyframe's, or after `keyframe_max_gap` frames; new points are
-triangulated against the previous keyframes, weak points culled, then a local BA
+triangulated against earlier keyframes (`triangulation_keyframes`, the widest
+baseline first), weak points culled, then a local BA
 runs, and every `full_every` keyframes (once the map has grown by `full_growth`
 since the last) a full one, both self-calibrating.
 """
@@ -24,7 +27,7 @@ from scipy.spatial import cKDTree
 
 from crossview.geometry.pinhole import Intrinsics
 from crossview.geometry.transforms import SE3
-from crossview.ground import bundle, features, twoview
+from crossview.ground import bundle, features, klt, twoview
 from crossview.ground.slam_map import FrameTrack, Keyframe, SlamMap
 
 log = logging.getLogger("crossview.ground")
@@ -52,6 +55,7 @@ class _Obs:
     kp: np.ndarray
     desc: np.ndarray
     rgb: np.ndarray
+    gray: np.ndarray
 
 
 def _rgb_at(bgr: np.ndarray, kp: np.ndarray) -> np.ndarray:
@@ -89,6 +93,7 @@ class Tracker:
         self.bridge: dict | None = None
         self.prev_obs: _Obs | None = None
         self.prev_obs_for_track: _Obs | None = None
+        self.flow_from: tuple | None = None    # (segment, frame, gray, {pid: px}) of the last tracked frame
         self.stats = {"fallbacks": 0, "local_ba": 0, "full_ba": 0, "lost": 0, "sharp_turns": 0}
 
     # -- public ---------------------------------------------------------------------
@@ -151,7 +156,7 @@ class Tracker:
 
     def feed(self, frame: int, time: float, gray: np.ndarray, bgr: np.ndarray) -> str:
         kp, desc = self.extract(gray)
-        obs = _Obs(frame, time, kp, desc, _rgb_at(bgr, kp))
+        obs = _Obs(frame, time, kp, desc, _rgb_at(bgr, kp), gray)
         prev, self.prev_obs = self.prev_obs, obs
         self.prev_obs_for_track = prev
         if len(kp) < max(30, self.cfg.min_tracked // 2):
@@ -313,6 +318,9 @@ class Tracker:
                 return f"lost ({n} matches): new segment, bridged"
             self.stats["fallbacks"] += 1
         pose, pids, rows = res
+        if self.cfg.flow_refine:
+            pose, pids, rows = self._refine_by_flow(obs, pose, pids, rows)
+        self.flow_from = (self.seg, obs.frame, obs.gray, dict(zip(pids.tolist(), obs.kp[rows].tolist())))
         smap.desc[pids] = obs.desc[rows]        # follow the appearance along the video
         self.since_kf += 1
         need_kf = (fallback or len(pids) < self.cfg.keyframe_min_ratio * self.ref_kf_tracked
@@ -340,6 +348,24 @@ class Tracker:
         self.steps = (self.steps + [np.linalg.norm(pose.center - p_prev.center) / max(1, obs.frame - f_prev)])[-PLAUSIBLE_STEPS:]
         self.last = [(f_prev, p_prev), (obs.frame, pose)]
         return status
+
+    def _refine_by_flow(self, obs: _Obs, pose: SE3, pids: np.ndarray, rows: np.ndarray):
+        """The matched keypoints moved to where optical flow takes each point from its
+        position in the previous tracked frame (`klt.refine`), then the pose refined
+        again on them."""
+        src = self.flow_from
+        if src is None or src[0] is not self.seg or obs.frame - src[1] > 2:
+            return pose, pids, rows
+        pos = src[3]
+        have = np.flatnonzero([p in pos for p in pids.tolist()])
+        if len(have) < 10:
+            return pose, pids, rows
+        prev_px = np.array([pos[p] for p in pids[have].tolist()])
+        px, ok = klt.refine(src[2], obs.gray, prev_px, obs.kp[rows[have]])
+        obs.kp[rows[have[ok]]] = px[ok]
+        self.stats["flow_refined"] = self.stats.get("flow_refined", 0) + int(ok.sum())
+        pose, inl = twoview.refine_pose(self.K, self.seg.smap.xyz[pids], obs.kp[rows], pose, self.thr * 2)
+        return pose, pids[inl], rows[inl]
 
     def _frame_rotation(self, prev: _Obs | None, obs: _Obs) -> np.ndarray | None:
         """Rotation from the previous frame (cam_obs from cam_prev), on a quarter of the
@@ -403,7 +429,8 @@ class Tracker:
         smap = self.seg.smap
         cur = smap.keyframes[k]
         made = 0
-        for j in range(k - 1, max(-1, k - 3), -1):
+        # widest baseline first: a keypoint goes to the first pair that triangulates it
+        for j in [k - d for d in sorted(set(self.cfg.triangulation_keyframes), reverse=True) if k - d >= 0]:
             ref = smap.keyframes[j]
             ra = np.flatnonzero(ref.pids < 0)
             rb = np.flatnonzero(cur.pids < 0)
@@ -513,6 +540,7 @@ class Tracker:
     def _close_segment(self) -> None:
         seg = self.seg
         self.seg, self.ref, self.pending, self.last, self.steps = None, None, [], [], []
+        self.flow_from = None
         if seg is None:
             return
         if len(seg.smap.keyframes) >= 3:
