@@ -182,7 +182,8 @@ def test_tracking_continues_through_a_ba_that_moves_the_map(corridor):
     assert len(tr.seg.smap.keyframes) > 5
     assert tr.stats["fallbacks"] == 0 and tr.stats["lost"] == 0
     matched = [len(t.pids) for t in tr.seg.tracks if not t.is_keyframe][2:]     # after the init's frames
-    assert min(matched) > 0.7 * np.median(matched)
+    # no dip from one frame to the next (the flow extension makes the counts grow along the run)
+    assert min(b / a for a, b in zip(matched[:-1], matched[1:])) > 0.7
     segs = tr.finish()
     fp = segment_poses(segs[0], tr.K)
     c = np.array([p.pose.center for p in fp])
@@ -252,3 +253,18 @@ def test_flow_refinement_recovers_a_subpixel_shift():
     assert ok[1:].mean() > 0.9
     err = np.linalg.norm(px[1:][ok[1:]] - (corners[1:][ok[1:]] + shift), axis=1)
     assert np.median(err) < 0.1 and err.max() < 0.3
+
+
+def test_flow_extension_makes_tracks_longer(corridor):
+    """Points the detector loses are followed by optical flow: on the corridor the map
+    points are seen by a third more keyframes with it (4.0 against 3.0 on average)."""
+    imgs, _ = corridor
+
+    def mean_track(extend: bool) -> float:
+        tr = Tracker(K_SCENE, _cfg(flow_extend=extend).ground)
+        for i, im in enumerate(imgs):
+            tr.feed(i, i / 30, cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), im)
+        sm = tr.seg.smap
+        return float(np.mean([len(sm.obs[p]) for p in range(sm.n) if sm.alive[p]]))
+
+    assert mean_track(True) > 1.2 * mean_track(False)

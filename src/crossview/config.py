@@ -125,6 +125,8 @@ class GroundConfig(_Section):
         "back, the widest baseline first (8, 4, 2, 1 collapsed the small city's scale at its sharp corner)")
     flow_refine: bool = Field(True, description="matched keypoints refined by Lucas-Kanade flow from the "
                               "previous frame: one consistent offset per track instead of fresh detector noise")
+    flow_extend: bool = Field(True, description="map points the detector lost are followed by the same flow "
+                              "and kept as keypoints (longer tracks)")
     search_window_px: float = Field(20.0, gt=0, description="projection-guided search radius")
     min_tracked: int = Field(50, ge=6, description="below this a frame falls back to PnP-RANSAC")
     keyframe_min_ratio: float = Field(0.9, gt=0, le=1, description="new keyframe when tracked/ref below this")

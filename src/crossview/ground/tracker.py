@@ -364,8 +364,38 @@ class Tracker:
         px, ok = klt.refine(src[2], obs.gray, prev_px, obs.kp[rows[have]])
         obs.kp[rows[have[ok]]] = px[ok]
         self.stats["flow_refined"] = self.stats.get("flow_refined", 0) + int(ok.sum())
+        if self.cfg.flow_extend:
+            pids, rows = self._extend_by_flow(obs, pose, pids, rows, src)
         pose, inl = twoview.refine_pose(self.K, self.seg.smap.xyz[pids], obs.kp[rows], pose, self.thr * 2)
         return pose, pids[inl], rows[inl]
+
+    def _extend_by_flow(self, obs: _Obs, pose: SE3, pids: np.ndarray, rows: np.ndarray, src):
+        """Points of the previous frame the detector lost here, followed by optical flow
+        from their previous position (started at their projection): they become
+        keypoints of this frame, so a track lasts as long as the flow holds, not as long
+        as ORB re-detects the corner (median 4 keyframes)."""
+        smap = self.seg.smap
+        matched = set(pids.tolist())
+        lost = np.array([p for p in src[3] if p not in matched and smap.alive[p]], np.int64)
+        if len(lost) == 0:
+            return pids, rows
+        Xc = pose.apply(smap.xyz[lost])
+        front = Xc[:, 2] > 1e-3
+        lost, Xc = lost[front], Xc[front]
+        pred = self.K.project_cam(Xc)
+        inside = self.K.in_image(pred, margin=8)     # the flow window must fit
+        lost, pred = lost[inside], pred[inside]
+        if len(lost) == 0:
+            return pids, rows
+        prev_px = np.array([src[3][p] for p in lost.tolist()])
+        px, ok = klt.refine(src[2], obs.gray, prev_px, pred, max_shift_px=2 * self.thr)
+        lost, px = lost[ok], px[ok]
+        n0 = len(obs.kp)
+        obs.kp = np.vstack([obs.kp, px])
+        obs.desc = np.vstack([obs.desc, smap.desc[lost]])
+        obs.rgb = np.vstack([obs.rgb, smap.rgb[lost]])
+        self.stats["flow_extended"] = self.stats.get("flow_extended", 0) + len(lost)
+        return np.concatenate([pids, lost]), np.concatenate([rows, np.arange(n0, n0 + len(lost))])
 
     def _frame_rotation(self, prev: _Obs | None, obs: _Obs) -> np.ndarray | None:
         """Rotation from the previous frame (cam_obs from cam_prev), on a quarter of the
