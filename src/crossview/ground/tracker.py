@@ -364,9 +364,12 @@ class Tracker:
         px, ok = klt.refine(src[2], obs.gray, prev_px, obs.kp[rows[have]])
         obs.kp[rows[have[ok]]] = px[ok]
         self.stats["flow_refined"] = self.stats.get("flow_refined", 0) + int(ok.sum())
+        before = (pose, pids, rows)
         if self.cfg.flow_extend:
             pids, rows = self._extend_by_flow(obs, pose, pids, rows, src)
         pose, inl = twoview.refine_pose(self.K, self.seg.smap.xyz[pids], obs.kp[rows], pose, self.thr * 2)
+        if inl.sum() < max(15, self.cfg.min_tracked // 3):
+            return before            # the flow made it worse: keep the descriptor matches' pose
         return pose, pids[inl], rows[inl]
 
     def _extend_by_flow(self, obs: _Obs, pose: SE3, pids: np.ndarray, rows: np.ndarray, src):
@@ -389,6 +392,7 @@ class Tracker:
             return pids, rows
         prev_px = np.array([src[3][p] for p in lost.tolist()])
         px, ok = klt.refine(src[2], obs.gray, prev_px, pred, max_shift_px=2 * self.thr)
+        ok &= self.K.in_image(px, margin=2)      # the flow may carry a point past the border
         lost, px = lost[ok], px[ok]
         n0 = len(obs.kp)
         obs.kp = np.vstack([obs.kp, px])
