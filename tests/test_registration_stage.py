@@ -92,16 +92,9 @@ def test_register_refuses_a_degenerate_ground_cloud(small_ws, tmp_path):
 def test_too_few_segments_with_gps_fall_back_to_gps_and_icp(small_ws, tmp_path):
     """Below `min_matched_segments` the boundary match is not trusted: with a GPS
     track the cameras are the GPS start refined by ICP, said in the report."""
-    import yaml
-
     from crossview.io.trajectory import read_tum
 
-    root = tmp_path / "ws"
-    shutil.copytree(small_ws.root, root, ignore=shutil.ignore_patterns("registration"))
-    cfg = yaml.safe_load((root / "config.yaml").read_text()) or {}
-    cfg.setdefault("registration", {})["min_matched_segments"] = 10_000
-    (root / "config.yaml").write_text(yaml.safe_dump(cfg))
-    ws = Workspace(root)
+    ws = _with_config(small_ws, tmp_path / "ws", min_matched_segments=10_000)
     assert ws.gps_path.exists()
     rep = _run(ws)
     assert rep.counts["method"].startswith("gps + icp")

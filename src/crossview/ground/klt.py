@@ -17,9 +17,9 @@ _CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 def refine(prev_gray: np.ndarray, gray: np.ndarray, prev_px: np.ndarray, px: np.ndarray, *, window: int = 11,
            levels: int = 2, max_fb_px: float = 0.3, max_shift_px: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """Positions in `gray` of the points at `prev_px` in `prev_gray`, started at `px`
-    (the matched keypoints): -> (refined (n, 2), ok mask). A point is kept when the
-    flow tracked back lands within `max_fb_px` of where it started and the refined
-    position lies within `max_shift_px` of the keypoint (the same feature)."""
+    (a matched keypoint or a projection): -> (refined (n, 2), ok mask). A point is
+    kept when the flow tracked back lands within `max_fb_px` of where it started and
+    the refined position lies within `max_shift_px` of `px` (the same feature)."""
     n = len(prev_px)
     if n == 0:
         return np.zeros((0, 2)), np.zeros(0, bool)

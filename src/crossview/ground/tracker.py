@@ -320,7 +320,7 @@ class Tracker:
         pose, pids, rows = res
         if self.cfg.flow_refine:
             pose, pids, rows = self._refine_by_flow(obs, pose, pids, rows)
-        self.flow_from = (self.seg, obs.frame, obs.gray, dict(zip(pids.tolist(), obs.kp[rows].tolist())))
+            self.flow_from = (self.seg, obs.frame, obs.gray, dict(zip(pids.tolist(), obs.kp[rows].tolist())))
         smap.desc[pids] = obs.desc[rows]        # follow the appearance along the video
         self.since_kf += 1
         need_kf = (fallback or len(pids) < self.cfg.keyframe_min_ratio * self.ref_kf_tracked

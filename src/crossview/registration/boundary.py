@@ -64,7 +64,6 @@ class BoundaryResult:
     stats: object                  # local_search.SearchStats
 
 
-
 def apply_per_frame(xyz: np.ndarray, normals: np.ndarray | None, frame: np.ndarray, sims: list[Sim3]):
     out = np.empty_like(xyz)
     nout = None if normals is None else np.empty_like(normals)
@@ -77,7 +76,6 @@ def apply_per_frame(xyz: np.ndarray, normals: np.ndarray | None, frame: np.ndarr
         if normals is not None:
             nout[idx] = sims[f].rotate(normals[idx])
     return out, nout
-
 
 
 def _refit(warp: PathWarp, candidates, boundaries, centroids, seg_arc, dm, cfg):
@@ -173,8 +171,6 @@ def _robust_warp(ok, chosen, boundaries, centroids, seg_arc, cfg):
                               cfg.anchor_max_shift_m, np.radians(cfg.theta_th_deg) / 2)
     warp = PathWarp(anchor_s[keep], [chosen[i] for i in m[keep]], mass[keep], cfg.blend_sigma_m)
     return m, anchor_s, mass, keep, warp
-
-
 
 
 def register(over, dm, dsm, transform, f: Facades, prior, cfg, rep) -> BoundaryResult:
