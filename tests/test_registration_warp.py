@@ -3,7 +3,7 @@ import numpy as np
 from affine import Affine
 
 from crossview.geometry.transforms import Sim2
-from crossview.registration import trajectory_warp as tw
+from crossview.geometry import path_warp as tw
 from crossview.registration import vertical as vt
 
 

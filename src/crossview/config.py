@@ -87,7 +87,8 @@ class BundleConfig(_Section):
     refine_distortion: bool = True
     loss: Literal["cauchy", "huber", "soft_l1", "trivial"] = "cauchy"
     loss_scale_px: float = Field(1.0, gt=0)
-    gps_sigma_m: float = Field(5.0, gt=0, description="weak GPS prior when gps.csv exists")
+    gps_sigma_m: float = Field(5.0, gt=0, description="the GPS prior's standard deviation per keyframe "
+                               "(ground.gps_prior)")
     local_intrinsics: bool = Field(False, description="the local BA also refines the intrinsics (its fixed "
                                    "keyframes cannot follow them, so off by default)")
     focal_min_rotation_deg: float = Field(15.0, ge=0, description="focal is refined once the keyframes' "
@@ -137,6 +138,10 @@ class GroundConfig(_Section):
     bridge_max_frames: int = Field(60, ge=0, description="after a loss, frames dead-reckoned (frame-to-frame "
                                    "rotation, constant speed) until a new segment links on")
     ransac_px: float = Field(2.0, gt=0)
+    gps_prior: bool = Field(True, description="with inputs/ground/gps.csv: each segment is aligned to the fixes "
+                            "and its final BA holds the keyframes to them (bundle.gps_sigma_m); the ground "
+                            "frame is then UTM minus an origin (report.json: gps). The ground bench runs "
+                            "without GPS")
     bundle: BundleConfig = BundleConfig()
     dense: DenseGroundConfig = DenseGroundConfig()
 

@@ -27,10 +27,13 @@ class BAResult:
 def adjust(smap: SlamMap, K: Intrinsics, variable: list[int], *, fixed: list[int] | None = None,
            refine_focal: bool = True, refine_pp: bool = True, refine_dist: bool = True,
            loss: str = "cauchy", loss_scale_px: float = 1.0, max_iterations: int = 30,
-           outlier_px: float | None = 4.0, min_obs: int = 2, model: str = "RADIAL") -> BAResult:
+           outlier_px: float | None = 4.0, min_obs: int = 2, model: str = "RADIAL",
+           priors: dict[int, np.ndarray] | None = None, prior_sigma_m: float = 5.0) -> BAResult:
     """Adjust the keyframes `variable` and every point they see; the other keyframes
     observing those points enter fixed (plus `fixed`). Updates smap in place; then
-    drops the observations reprojecting beyond `outlier_px` (None: keeps them all)."""
+    drops the observations reprojecting beyond `outlier_px` (None: keeps them all).
+    `priors` (keyframe -> camera centre, e.g. GPS) add a position prior of
+    `prior_sigma_m` with a robust loss, and then fix the gauge instead of two cameras."""
     import pycolmap
 
     variable = sorted(set(variable))
@@ -66,7 +69,8 @@ def adjust(smap: SlamMap, K: Intrinsics, variable: list[int], *, fixed: list[int
         config.add_image(k + 1)
     for k in fixed_set:
         config.set_constant_rig_from_world_pose(rec.images[k + 1].frame_id)
-    if not fixed_set:
+    use_priors = bool(priors) and sum(k in kf_set for k in priors) >= 3
+    if not fixed_set and not use_priors:
         # gauge: the first camera and the scale through the second (COLMAP's two-camera gauge)
         config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     options = pycolmap.BundleAdjustmentOptions()
@@ -82,7 +86,20 @@ def adjust(smap: SlamMap, K: Intrinsics, variable: list[int], *, fixed: list[int
     # keyframe sees its neighbours), so sparse Cholesky stays cheap: 4x faster at 434
     # keyframes when forced either way, and the medium drive has 1093
     options.ceres.max_num_images_direct_sparse_cpu_solver = 100_000
-    ba = pycolmap.create_default_bundle_adjuster(options, config, rec)
+    if use_priors:
+        cov = np.eye(3) * prior_sigma_m ** 2
+        pp = []
+        for k in sorted(kf_set & set(priors)):
+            prior = pycolmap.PosePrior(position=np.asarray(priors[k], np.float64), position_covariance=cov,
+                                       coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN)
+            prior.corr_data_id = rec.images[k + 1].data_id
+            pp.append(prior)
+        prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
+        # a fix metres off (multipath) must not bend the map: Cauchy beyond ~2.8 sigma
+        prior_options.ceres.prior_position_loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        ba = pycolmap.create_pose_prior_bundle_adjuster(options, prior_options, config, pp, rec)
+    else:
+        ba = pycolmap.create_default_bundle_adjuster(options, config, rec)
     summary = ba.solve()
 
     K_new = Intrinsics.from_pycolmap(rec.cameras[1]) if (refine_focal or refine_pp or refine_dist) else K

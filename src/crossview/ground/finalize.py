@@ -78,9 +78,15 @@ def link_transform(prev: Segment, seg: Segment) -> Sim3 | None:
 
 
 def chain(segments: list[Segment]) -> list[tuple[int, Sim3]]:
-    """For each segment: (group id, Sim3 into the group's first segment)."""
+    """For each segment: (group id, Sim3 into the group's first segment). Segments put
+    on the GPS track share its frame: one group, no link needed."""
     out: list[tuple[int, Sim3]] = []
+    gps_group = None
     for i, seg in enumerate(segments):
+        if seg.gps is not None and seg.gps.ok:
+            gps_group = i if gps_group is None else gps_group
+            out.append((gps_group, Sim3.identity()))
+            continue
         S = None
         if seg.link is not None and seg.link["prev"] < i:
             S = link_transform(segments[seg.link["prev"]], seg)

@@ -16,7 +16,7 @@ import numpy as np
 
 from crossview.errors import InputError
 from crossview.geometry.pinhole import Intrinsics
-from crossview.ground import dense, export
+from crossview.ground import dense, export, gps_prior
 from crossview.ground.finalize import chain, segment_poses, transform_segment
 from crossview.ground.frames import frame_problem, iter_frames
 from crossview.ground.tracker import Tracker
@@ -48,6 +48,7 @@ def run(ctx) -> None:
     videos, frame_files = ws.ground_videos(), ws.ground_frames()
     if not videos and not frame_files:
         raise InputError("no video (mp4/mov/mkv) and no frames/ folder", ws.ground_inputs)
+    gps = _gps_track(ws, cfg, log)
     status: dict[int, tuple[float, str]] = {}
     tracker = None
     prev_gray = None
@@ -65,7 +66,7 @@ def run(ctx) -> None:
                 f, why = focal_guess(cfg, size[1], frame_files[0] if frame_files and not videos else None)
                 K0 = Intrinsics(size[1], size[0], f, f, (size[1] - 1) / 2, (size[0] - 1) / 2)
                 log.info("ground: %dx%d frames, focal guess %.1f px (%s)", size[1], size[0], f, why)
-                tracker = Tracker(K0, cfg)
+                tracker = Tracker(K0, cfg, gps=gps)
             if fr.bgr.shape[:2] != size:
                 status[fr.index] = (fr.time, f"size {fr.bgr.shape[1]}x{fr.bgr.shape[0]} differs from the first frame")
                 continue
@@ -154,6 +155,16 @@ def run(ctx) -> None:
         "poses_refined": kinds["refined"], "poses_carried": kinds["carried"], "poses_bridged": kinds["bridged"],
         "tracking_fps": round(len(status) / max(track_time, 1e-9), 2), **tracker.stats, **dense_stats})
     rep.parameters.update({"intrinsics": K.to_dict()})
+    if gps is not None:
+        al = [segments[i].gps for i in main_ids]
+        on = [a for a in al if a is not None and a.ok]
+        rep.extra["gps"] = {"epsg": gps.epsg, "origin": gps.origin.tolist(), "sigma_m": gps.sigma_m,
+                            "frame": "UTM minus origin" if on else "the first keyframe's (not put on the track)",
+                            "segments_on_track": len(on),
+                            "keyframes_with_prior": sum(len(a.priors) for a in on),
+                            "rms_rigid_m": [round(a.rms_rigid_m, 3) for a in on],
+                            "rms_warped_m": [round(a.rms_warped_m, 3) for a in on],
+                            "not_on_track": [a.reason for a in al if a is not None and not a.ok]}
     unreg = len(status) - len(registered)
     if unreg:
         log.warning("ground: %d of %d frames not registered (%s); see ground/frames.csv", unreg, len(status),
@@ -161,6 +172,21 @@ def run(ctx) -> None:
     log.info("ground: tracker %s, %.1f frames/s", tracker.stats, len(status) / max(track_time, 1e-9))
     log.info("ground: %d/%d frames registered, %d keyframes, %d segment(s), fx %.1f k1 %.3f", len(registered),
              len(status), rep.counts["keyframes"], len(segments), K.fx, K.k1)
+
+
+def _gps_track(ws, cfg, log) -> gps_prior.GpsTrack | None:
+    if not ws.gps_path.exists():
+        return None
+    if not cfg.gps_prior:
+        log.info("ground: %s not used (ground.gps_prior: false)", ws.gps_path)
+        return None
+    from crossview.io.gps import read_gps_csv
+
+    tr = read_gps_csv(ws.gps_path)
+    if len(tr) < 10:
+        log.warning("ground: %s has %d fixes: not used as a prior (need 10)", ws.gps_path, len(tr))
+        return None
+    return gps_prior.from_lonlat(tr.time_s, tr.lon, tr.lat, tr.alt, cfg.bundle.gps_sigma_m)
 
 
 def _new_keyframes(tracker, have: dict) -> list[int]:

@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 
 from crossview.geometry.pinhole import Intrinsics
 from crossview.geometry.transforms import SE3
-from crossview.ground import bundle, features, klt, twoview
+from crossview.ground import bundle, features, gps_prior, klt, twoview
 from crossview.ground.slam_map import FrameTrack, Keyframe, SlamMap
 
 log = logging.getLogger("crossview.ground")
@@ -46,6 +46,7 @@ class Segment:
     bridged: list[tuple[int, float, SE3]] = field(default_factory=list)   # dead-reckoned frames after the segment
     anchor_kf: int = -1             # keyframe the bridged poses are relative to
     link: dict | None = None        # how this segment hangs on the previous one (see Tracker._link)
+    gps: gps_prior.Alignment | None = None   # with a GPS track: how the segment was put on it
 
 
 @dataclass
@@ -77,8 +78,9 @@ def _angle_deg(R: np.ndarray) -> float:
 
 
 class Tracker:
-    def __init__(self, K: Intrinsics, cfg, extractor=None):
+    def __init__(self, K: Intrinsics, cfg, extractor=None, gps: gps_prior.GpsTrack | None = None):
         self.K, self.cfg, self.b = K, cfg, cfg.bundle
+        self.gps = gps
         self.extract = extractor or features.OrbExtractor(cfg.n_features)
         self.segments: list[Segment] = []
         self.seg: Segment | None = None
@@ -528,6 +530,8 @@ class Tracker:
         kw = dict(refine_focal=calib and b.refine_focal and self._focal_observable(),
                   refine_dist=calib and b.refine_distortion, loss=b.loss, loss_scale_px=b.loss_scale_px,
                   max_iterations=max_iterations, outlier_px=2 * self.thr)
+        if final and self.seg.gps is not None and self.seg.gps.ok:
+            kw.update(priors=self.seg.gps.priors, prior_sigma_m=b.gps_sigma_m)
         if final and calib and b.refine_principal_point and self._focal_observable():
             res = self._self_calibrating(self.K, refine_pp=True, **kw)
             if b.refine_distortion:
@@ -544,6 +548,29 @@ class Tracker:
         self.stats["full_ba"] += 1
         log.debug("full BA %d keyframes: fx %.1f k1 %.3f, cost %.3g -> %.3g", nk, self.K.fx,
                   self.K.k1, res.initial_cost, res.final_cost)
+
+    def _put_on_gps(self, seg: Segment) -> None:
+        """Align the closing segment to the GPS track (gps_prior): its final BA then
+        carries the fixes as priors. A bridge already started from this segment is
+        expressed in its anchor camera's frame, whose scale changes with it."""
+        smap = seg.smap
+        time_of = {tr.frame: tr.time for tr in seg.tracks}
+        times = np.array([time_of.get(kf.frame, np.nan) for kf in smap.keyframes])
+        al, per = gps_prior.align(np.array([kf.pose.center for kf in smap.keyframes]),
+                                  np.array([kf.pose.R for kf in smap.keyframes]), times, self.gps)
+        seg.gps = al
+        if not al.ok:
+            log.warning("ground: segment of %d keyframes not put on the GPS track: %s", len(smap.keyframes),
+                        al.reason)
+            return
+        seg.tracks, seg.bridged = gps_prior.apply_to_map(smap, per, seg.tracks, seg.bridged, seg.anchor_kf)
+        br = self.bridge
+        if br is not None and br["seg"] is seg and 0 <= seg.anchor_kf < len(per):
+            s = per[seg.anchor_kf].s
+            br["C"], br["v_cam"] = br["C"] * s, br["v_cam"] * s
+            br["poses"] = {f: SE3(P.R, P.t * s) for f, P in br["poses"].items()}
+        log.info("ground: segment put on the GPS track (%s): %.2f m RMS after one similarity, %.2f m after "
+                 "the drift warp", al.reason, al.rms_rigid_m, al.rms_warped_m)
 
     def _self_calibrating(self, K: Intrinsics, *, outlier_px: float, **kw) -> bundle.BAResult:
         """Full BA with self-calibration. A lens model no lens has is never kept (radial
@@ -579,6 +606,8 @@ class Tracker:
             return
         if len(seg.smap.keyframes) >= 3:
             self.seg = seg
+            if self.gps is not None:
+                self._put_on_gps(seg)
             self._full(max_iterations=self.b.final_iterations, final=True)
             self.seg = None
         self.segments.append(seg)

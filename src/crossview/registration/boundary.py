@@ -17,7 +17,7 @@ import numpy as np
 from crossview.geometry.transforms import Sim2, Sim3, umeyama_2d
 from crossview.registration import global_mrf
 from crossview.registration import local_search as ls
-from crossview.registration.trajectory_warp import PathWarp, consistent_anchors, fit_smooth_warp, nearest_arc
+from crossview.geometry.path_warp import PathWarp, consistent_anchors, fit_smooth_warp, nearest_arc
 from crossview.registration.vertical import interpolated_terrain, terrain_sampler, vertical_offsets
 
 log = logging.getLogger("crossview.register")

@@ -93,7 +93,7 @@ def transforms_document(lf, seg, boundaries, b, scale_source: str, sigma_m: floa
             s_arc, is_anchor = anchor_of.get(i, (None, False))
             dz = None
             if s_arc is not None and len(b.vfit.samples_s):
-                from crossview.registration.trajectory_warp import smooth_along
+                from crossview.geometry.path_warp import smooth_along
 
                 dz = float(smooth_along(np.array([s_arc]), b.vfit.samples_s, b.vfit.samples_dz,
                                         np.ones(len(b.vfit.samples_s)), sigma_m)[0])

@@ -6,6 +6,12 @@ adjustment over the sparse model's 2D-3D observations, with every camera's
 centre pulled to its target by a position prior (pycolmap's pose-prior bundle
 adjuster), restores the epipolar consistency while staying on the registration.
 A model without observations has nothing to adjust; the caller is told why.
+Only the images that observe points enter (the ground model's keyframes): a
+video's other frames carry a pose and no keypoints, so in the adjustment they
+would be six free parameters held by a position prior alone (their rotation
+undetermined), and 3,276 of them on the medium drive switched Ceres to its
+iterative solver and kept the stage busy for over ten minutes. The caller moves
+them with their nearest adjusted frame.
 """
 from __future__ import annotations
 
@@ -47,8 +53,11 @@ def refine(sparse: Path, image_transforms: dict[int, Sim3], sigma_m: float,
         p.xyz = image_transforms[min(e.image_id for e in els)].apply(np.asarray(p.xyz)[None])[0]
     priors = []
     cov = np.eye(3) * sigma_m ** 2
+    observing = set()
+    for p in rec.points3D.values():
+        observing.update(e.image_id for e in p.track.elements)
     for iid, im in rec.images.items():
-        if not im.has_pose:
+        if not im.has_pose or iid not in observing:
             continue
         pose = im.cam_from_world()
         target = pose_under(SE3(pose.rotation.matrix(), np.asarray(pose.translation)), image_transforms[iid])
@@ -63,7 +72,7 @@ def refine(sparse: Path, image_transforms: dict[int, Sim3], sigma_m: float,
         return RefineResult(None, "too few observations or cameras left inside the registered part", n_obs)
     config = pycolmap.BundleAdjustmentConfig()
     for iid, im in rec.images.items():
-        if im.has_pose:
+        if im.has_pose and iid in observing:
             config.add_image(iid)
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = False
@@ -74,12 +83,15 @@ def refine(sparse: Path, image_transforms: dict[int, Sim3], sigma_m: float,
         # one thread: Ceres' threaded Schur elimination sums in a varying order, and a
         # last-bit change of a pose moves a point across a LAS quantum and the mesh after it
         options.ceres.solver_options.num_threads = 1
+    if hasattr(options, "ceres") and hasattr(options.ceres, "max_num_images_direct_sparse_cpu_solver"):
+        # a video's model is banded: sparse Cholesky stays cheap past COLMAP's 1000-image switch
+        options.ceres.max_num_images_direct_sparse_cpu_solver = 100_000
     prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
     ba = pycolmap.create_pose_prior_bundle_adjuster(options, prior_options, config, priors, rec)
     summary = ba.solve()
     poses = {}
     for iid, im in rec.images.items():
-        if im.has_pose:
+        if im.has_pose and iid in observing:
             p = im.cam_from_world()
             poses[int(iid)] = SE3(p.rotation.matrix(), np.asarray(p.translation))
     cost = summary.ceres_summary

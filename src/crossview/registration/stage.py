@@ -29,7 +29,7 @@ from crossview.registration import ground_buildings as gb
 from crossview.registration import local_search as ls
 from crossview.registration import overview_buildings as ob
 from crossview.registration.boundary import Facades
-from crossview.registration.trajectory_warp import arc_length
+from crossview.geometry.path_warp import arc_length
 
 MIN_GROUND_POINTS = 1000
 
@@ -346,12 +346,22 @@ def run(ctx) -> None:
                 if im.image_id in refined.poses:
                     target = _cw_under(im.pose, image_sims[im.image_id])
                     corrections[int(f)] = refined.poses[im.image_id].inverse().compose(target)
+            # frames the adjustment did not hold (no keypoints) move with the nearest one it did
+            done = np.array(sorted(corrections), np.int64)
+            for f in np.setdiff1d(np.unique(image_frame), done).tolist() if len(done) else []:
+                j = int(np.clip(np.searchsorted(done, f), 1, len(done) - 1)) if len(done) > 1 else 0
+                near = done[j] if len(done) == 1 or abs(done[j] - f) < abs(done[j - 1] - f) else done[j - 1]
+                corrections[int(f)] = corrections[int(near)]
             for f, C in corrections.items():
                 sel = point_frame == f
                 reg_xyz[sel] = C.apply(reg_xyz[sel])
                 if reg_n is not None:
                     reg_n[sel] = C.rotate(reg_n[sel])
                 poses_utm[f] = _wc_under(poses_utm[f], C)
+            for im, f in zip(inp.model.images, image_frame):
+                if im.image_id not in refined.poses and int(f) in corrections:
+                    refined.poses[im.image_id] = _cw_under(_cw_under(im.pose, image_sims[im.image_id]),
+                                                           corrections[int(f)])
             rep.counts["pose_refinement_observations"] = refined.observations
         rep.extra["pose_refinement"] = refined.reason
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crossview.registration.trajectory_warp import smooth_along
+from crossview.geometry.path_warp import smooth_along
 
 
 @dataclass(frozen=True)

@@ -250,7 +250,11 @@ def prepare_for(stage: str, ws: Workspace, scene: str, seed: int, executor: Exec
     from crossview.synthetic.generate import SIZES, _seed, get_drive
     from crossview.synthetic.world import get_world
 
-    if stage in ("satellite", "ground", "evaluate"):
+    if stage == "ground":
+        # issue #5's numbers are without GPS (the fixes would take the drift out)
+        ws.gps_path.unlink(missing_ok=True)
+        return
+    if stage in ("satellite", "evaluate"):
         return
     world = get_world(scene, seed)
     drive = get_drive(scene, seed)

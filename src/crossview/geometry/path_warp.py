@@ -1,4 +1,6 @@
-"""Per-camera transforms from the per-segment ones (seed 3.3.4's "transformed poses").
+"""Smooth similarities along a trajectory's arc length: the registration's per-camera
+transforms from the per-segment ones (seed 3.3.4's "transformed poses"), and the
+ground stage's drift warp onto a GPS track (`ground.gps_prior`).
 
 The ground reconstruction drifts along the path, so one similarity cannot fit it
 all: each registered segment's Sim2 holds where the segment is.
