@@ -7,7 +7,7 @@ from affine import Affine
 
 from crossview.geometry.geodesy import LocalFrame
 from crossview.geometry.transforms import SE3, Sim3, rotation_from_axis_angle
-from crossview.io.pointcloud import PointCloud, write_las
+from crossview.io.pointcloud import SOURCE_GROUND, SOURCE_SATELLITE, PointCloud, write_las
 from crossview.io.raster import Raster, write_raster
 from crossview.io.trajectory import write_tum
 
@@ -104,12 +104,16 @@ def test_combined_dsm_beats_satellite_where_ground_points_are_exact(tmp_path):
     rows, cols = np.mgrid[0:200, 0:200]
     x, y = T @ (cols.ravel() + 0.5, rows.ravel() + 0.5)
     zz = np.where(cols.ravel() < 100, z.ravel(), sat.ravel())    # exact ground-view points in the west half
-    write_las(tmp_path / "registration" / "fused.las", PointCloud(np.c_[x, y, zz]))
+    src = np.where(cols.ravel() < 100, SOURCE_GROUND, SOURCE_SATELLITE).astype(np.uint8)
+    write_las(tmp_path / "registration" / "fused.las", PointCloud(np.c_[x, y, zz], source=src))
     run_cli("evaluate", tmp_path)
     m = json.loads((tmp_path / "evaluation" / "metrics.json").read_text())
     c = m["combined"]
     assert c["satellite_dsm_rmse_m"] == pytest.approx(1.0, rel=0.05)
     assert c["dsm_rmse_m"] == pytest.approx(np.sqrt(0.5), rel=0.06)
+    # the cells the ground saw: exact there, the satellite's 1 m noise beside it
+    assert c["band_cells"] == pytest.approx(200 * 100, rel=0.02)
+    assert c["band_dsm_rmse_m"] < 0.05 and c["band_satellite_dsm_rmse_m"] == pytest.approx(1.0, rel=0.05)
     assert "Seed Table 3" in (tmp_path / "evaluation" / "report.html").read_text()
 
 

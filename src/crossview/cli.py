@@ -123,12 +123,47 @@ def _print_outcomes(result, ws) -> None:
         t.add_row(o.stage, o.status, o.detail,
                   f"{rep.wall_time_s:.1f}" if rep else "", f"{rep.peak_rss_mb:.0f}" if rep else "")
     Console(file=sys.stdout, width=110).print(t)
+    for label, path in (("DSM", ws.satellite("dsm.tif")), ("orthophoto", ws.satellite("ortho.tif")),
+                        ("fused cloud", ws.registration("fused.las")), ("mesh", ws.mesh("mesh.ply")),
+                        ("model", ws.texture("model.glb")), ("viewer", ws.texture("viewer.html"))):
+        if path.exists():
+            print(f"{label + ':':<13}{path}")
     metrics = ws.evaluation("metrics.json")
     if metrics.exists():
+        for line in key_metrics(json.loads(metrics.read_text())):
+            print(line)
         print(f"metrics: {metrics}")
         report = ws.evaluation("report.html")
         if report.exists():
             print(f"report:  {report}")
+
+
+# (group, key, label, format): what a user wants on one screen after a run with truth
+_KEY_METRICS = (
+    ("satellite", "dsm_rmse_m", "satellite DSM RMSE", "{:.2f} m"),
+    ("satellite", "dsm_median_abs_m", "satellite DSM median |error|", "{:.2f} m"),
+    ("satellite", "completeness", "satellite DSM within 1 m", "{:.1%}"),
+    ("ground", "ate_pct", "ground ATE (Sim3)", "{:.2f} % of the path"),
+    ("ground", "focal_rel_err", "ground focal error", "{:.2%}"),
+    ("registration", "rmse_m", "registered cameras to truth", "{:.2f} m RMS"),
+    ("registration", "rmse_in_dsm_frame_m", "... in the DSM's frame", "{:.2f} m RMS"),
+    ("registration", "method", "registration method", "{}"),
+    ("combined", "satellite_dsm_rmse_m", "DSM RMSE satellite only", "{:.3f} m"),
+    ("combined", "dsm_rmse_m", "DSM RMSE combined", "{:.3f} m"),
+    ("combined", "band_satellite_dsm_rmse_m", "... where the ground saw: satellite", "{:.3f} m"),
+    ("combined", "band_dsm_rmse_m", "... where the ground saw: combined", "{:.3f} m"),
+    ("mesh", "fscore_in_dsm_frame", "mesh F-score (DSM frame)", "{:.3f}"),
+    ("texture", "psnr_db", "texture held-out PSNR", "{:.2f} dB"),
+)
+
+
+def key_metrics(metrics: dict) -> list[str]:
+    out = []
+    for group, key, label, fmt in _KEY_METRICS:
+        v = metrics.get(group, {}).get(key)
+        if v is not None:
+            out.append(f"  {label:<38}{fmt.format(v)}")
+    return out
 
 
 def cmd_run(args, stages: list[str] | None = None, force: bool = False, strict: bool = True) -> int:

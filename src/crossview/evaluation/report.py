@@ -122,7 +122,12 @@ def write_report(ws: Workspace, metrics: dict) -> None:
     if comb:
         table3 = ("<h2>Seed Table 3, measured</h2><table><tr><th></th><th>RMSE (m)</th></tr>"
                   f"<tr><td>Satellite model</td><td>{comb['satellite_dsm_rmse_m']:.3f}</td></tr>"
-                  f"<tr><td>Combined model</td><td>{comb['dsm_rmse_m']:.3f}</td></tr></table>")
+                  f"<tr><td>Combined model</td><td>{comb['dsm_rmse_m']:.3f}</td></tr>")
+        if "band_dsm_rmse_m" in comb:
+            table3 += (f"<tr><td>Satellite model, cells the ground cameras saw ({comb['band_cells']})</td>"
+                       f"<td>{comb['band_satellite_dsm_rmse_m']:.3f}</td></tr>"
+                       f"<tr><td>Combined model, the same cells</td><td>{comb['band_dsm_rmse_m']:.3f}</td></tr>")
+        table3 += "</table>"
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>crossview report</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}td,th{{padding:2px 10px;border-bottom:1px solid #ddd}}
 figure{{display:inline-block;margin:1em}} img{{max-width:100%}}</style></head><body>

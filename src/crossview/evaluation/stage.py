@@ -181,7 +181,7 @@ def evaluate_combined(ws: Workspace, truth, satellite_offset_m=None) -> dict:
     over the cells both cover. `satellite_offset_m`: the satellite DSM's alignment, when
     `evaluate_satellite` already found it."""
     from crossview.evaluation.metrics import dsm_errors
-    from crossview.io.pointcloud import read_las
+    from crossview.io.pointcloud import SOURCE_GROUND, read_las
 
     fused = ws.registration("fused.las")
     if truth is None or not fused.exists() or not ws.satellite("dsm.tif").exists():
@@ -197,8 +197,17 @@ def evaluate_combined(ws: Workspace, truth, satellite_offset_m=None) -> dict:
         ref = shift_reference(ref, satellite_offset_m, cell)
     else:
         ref, _ = align_to_reference(sat, ref, cell)
-    return {"dsm_rmse_m": dsm_errors(combined, ref, mask=both).rmse_m,
-            "satellite_dsm_rmse_m": dsm_errors(sat, ref, mask=both).rmse_m}
+    out = {"dsm_rmse_m": dsm_errors(combined, ref, mask=both).rmse_m,
+           "satellite_dsm_rmse_m": dsm_errors(sat, ref, mask=both).rmse_m}
+    # the seed's second comparison: only the cells the ground cameras saw (a ground point lies in them)
+    if cloud.source is not None and (cloud.source == SOURCE_GROUND).any():
+        band = both & np.isfinite(highest_per_cell(cloud.xyz[cloud.source == SOURCE_GROUND], truth.transform,
+                                                   truth.shape))
+        if band.any():
+            out.update(band_dsm_rmse_m=dsm_errors(combined, ref, mask=band).rmse_m,
+                       band_satellite_dsm_rmse_m=dsm_errors(sat, ref, mask=band).rmse_m,
+                       band_cells=int(band.sum()))
+    return out
 
 
 def highest_per_cell(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray:
