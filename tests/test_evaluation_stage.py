@@ -115,6 +115,20 @@ def test_combined_dsm_beats_satellite_where_ground_points_are_exact(tmp_path):
     assert c["band_cells"] == pytest.approx(200 * 100, rel=0.02)
     assert c["band_dsm_rmse_m"] < 0.05 and c["band_satellite_dsm_rmse_m"] == pytest.approx(1.0, rel=0.05)
     assert "Seed Table 3" in (tmp_path / "evaluation" / "report.html").read_text()
+    assert "model_dsm_rmse_m" not in c                      # no mesh yet
+
+    # the combined model (mesh) resampled on the grid: here the truth surface itself
+    from crossview.io.mesh import Mesh, write_mesh
+
+    vx = np.c_[x - FRAME.origin[0], y - FRAME.origin[1], z.ravel() - FRAME.origin[2]]
+    i = (rows[:-1, :-1] * 200 + cols[:-1, :-1]).ravel()
+    faces = np.r_[np.c_[i, i + 200, i + 1], np.c_[i + 1, i + 200, i + 201]]
+    write_mesh(tmp_path / "mesh" / "mesh.ply", Mesh(vx, faces))
+    FRAME.save(tmp_path / "mesh" / "offset.json")
+    run_cli("evaluate", tmp_path)
+    c = json.loads((tmp_path / "evaluation" / "metrics.json").read_text())["combined"]
+    assert c["model_dsm_rmse_m"] < 0.05 and c["model_satellite_dsm_rmse_m"] == pytest.approx(1.0, rel=0.05)
+    assert c["band_model_dsm_rmse_m"] < 0.05
 
 
 def test_evaluate_without_truth_is_exit_2(tmp_path):

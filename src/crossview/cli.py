@@ -152,6 +152,10 @@ _KEY_METRICS = (
     ("combined", "dsm_rmse_m", "DSM RMSE combined", "{:.3f} m"),
     ("combined", "band_satellite_dsm_rmse_m", "... where the ground saw: satellite", "{:.3f} m"),
     ("combined", "band_dsm_rmse_m", "... where the ground saw: combined", "{:.3f} m"),
+    ("combined", "model_satellite_dsm_rmse_m", "model cells: satellite DSM RMSE", "{:.3f} m"),
+    ("combined", "model_dsm_rmse_m", "model cells: combined model (mesh) RMSE", "{:.3f} m"),
+    ("combined", "band_model_satellite_dsm_rmse_m", "... where the ground saw: satellite", "{:.3f} m"),
+    ("combined", "band_model_dsm_rmse_m", "... where the ground saw: model", "{:.3f} m"),
     ("mesh", "fscore_in_dsm_frame", "mesh F-score (DSM frame)", "{:.3f}"),
     ("texture", "psnr_db", "texture held-out PSNR", "{:.2f} dB"),
 )

@@ -127,6 +127,13 @@ def write_report(ws: Workspace, metrics: dict) -> None:
             table3 += (f"<tr><td>Satellite model, cells the ground cameras saw ({comb['band_cells']})</td>"
                        f"<td>{comb['band_satellite_dsm_rmse_m']:.3f}</td></tr>"
                        f"<tr><td>Combined model, the same cells</td><td>{comb['band_dsm_rmse_m']:.3f}</td></tr>")
+        if "model_dsm_rmse_m" in comb:
+            table3 += (f"<tr><td>Combined model (mesh resampled to the grid; satellite over the same cells: "
+                       f"{comb['model_satellite_dsm_rmse_m']:.3f})</td><td>{comb['model_dsm_rmse_m']:.3f}</td></tr>")
+        if "band_model_dsm_rmse_m" in comb:
+            table3 += (f"<tr><td>Combined model, cells the ground saw (satellite: "
+                       f"{comb['band_model_satellite_dsm_rmse_m']:.3f})</td>"
+                       f"<td>{comb['band_model_dsm_rmse_m']:.3f}</td></tr>")
         table3 += "</table>"
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>crossview report</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}td,th{{padding:2px 10px;border-bottom:1px solid #ddd}}

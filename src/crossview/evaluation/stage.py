@@ -200,6 +200,7 @@ def evaluate_combined(ws: Workspace, truth, satellite_offset_m=None) -> dict:
     out = {"dsm_rmse_m": dsm_errors(combined, ref, mask=both).rmse_m,
            "satellite_dsm_rmse_m": dsm_errors(sat, ref, mask=both).rmse_m}
     # the seed's second comparison: only the cells the ground cameras saw (a ground point lies in them)
+    band = np.zeros(truth.shape, bool)
     if cloud.source is not None and (cloud.source == SOURCE_GROUND).any():
         band = both & np.isfinite(highest_per_cell(cloud.xyz[cloud.source == SOURCE_GROUND], truth.transform,
                                                    truth.shape))
@@ -207,7 +208,38 @@ def evaluate_combined(ws: Workspace, truth, satellite_offset_m=None) -> dict:
             out.update(band_dsm_rmse_m=dsm_errors(combined, ref, mask=band).rmse_m,
                        band_satellite_dsm_rmse_m=dsm_errors(sat, ref, mask=band).rmse_m,
                        band_cells=int(band.sum()))
+    model = _mesh_on_truth_grid(ws, truth)
+    if model is not None:
+        # the seed's Table 3 compares the combined *model* resampled to the DSM grid: the mesh,
+        # whose visibility term removes satellite surfaces the ground cameras saw through
+        mb = np.isfinite(model) & np.isfinite(sat)
+        if mb.any():
+            out.update(model_dsm_rmse_m=dsm_errors(model, ref, mask=mb).rmse_m,
+                       model_satellite_dsm_rmse_m=dsm_errors(sat, ref, mask=mb).rmse_m)
+        if "band_cells" in out:
+            mband = mb & band
+            if mband.any():
+                out.update(band_model_dsm_rmse_m=dsm_errors(model, ref, mask=mband).rmse_m,
+                           band_model_satellite_dsm_rmse_m=dsm_errors(sat, ref, mask=mband).rmse_m)
     return out
+
+
+def _mesh_on_truth_grid(ws: Workspace, truth) -> np.ndarray | None:
+    """mesh/mesh.ply as a first-return DSM on the truth grid (vertical rays, Embree)."""
+    from crossview.geometry.geodesy import LocalFrame
+    from crossview.io.mesh import read_mesh
+    from crossview.synthetic.render import RayCaster
+
+    if not (ws.mesh("mesh.ply").exists() and ws.mesh("offset.json").exists()):
+        return None
+    m = read_mesh(ws.mesh("mesh.ply"))
+    if len(m.faces) == 0:
+        return None
+    origin = np.asarray(LocalFrame.load(ws.mesh("offset.json")).origin, np.float64)
+    rows, cols = np.mgrid[0:truth.shape[0], 0:truth.shape[1]]
+    x, y = truth.transform * (cols + 0.5, rows + 0.5)
+    z = RayCaster(m.vertices, m.faces).heights_from_above(np.asarray(x) - origin[0], np.asarray(y) - origin[1])
+    return z + origin[2]
 
 
 def highest_per_cell(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray:
