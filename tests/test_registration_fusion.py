@@ -17,7 +17,7 @@ def test_fusion_replaces_satellite_points_in_shared_voxels_only():
     gp = np.vstack([road, wall])
     ground = PointCloud(gp, np.full((len(gp), 3), 200, np.uint8), np.tile(np.float32([0, 0, 1]), (len(gp), 1)),
                         np.full(len(gp), SOURCE_GROUND, np.uint8), Visibility.from_lists([[7]] * len(gp)))
-    fused, replaced = fusion.fuse(sat, ground, 1.0)
+    fused, replaced, _ = fusion.fuse(sat, ground, 1.0)
     assert replaced == 25                       # the 5 x 5 road cells
     assert len(fused) == 400 - 25 + len(gp)
     assert (fused.source == SOURCE_GROUND).sum() == len(gp)
@@ -60,3 +60,42 @@ def test_point_to_plane_icp_recovers_a_small_motion():
     back = res.transform.apply(src)
     assert np.sqrt(np.mean(np.sum((back - src_true) ** 2, axis=1))) < 0.05
     assert res.rmse_m < 0.05
+
+
+def test_free_space_carving_lowers_a_fattened_edge_and_spares_the_roof():
+    from rasterio.transform import Affine
+
+    from crossview.registration import carve
+
+    T = Affine(0.5, 0, 0.0, 0, -0.5, 50.0)           # 100 x 100 cells of 0.5 m, y from 50 down to 0
+    dsm = np.zeros((100, 100))
+    dsm[:, 60:] = 12.0                                # a building from x = 30 m on
+    dsm[:, 40:60] = 12.0                              # ... fattened 10 m over the street by the matcher
+    rng = np.random.default_rng(0)
+    # a camera driving along x = 10 m at 2 m height, seeing the street (to x = 18 m) and the
+    # true façade at x = 30 m up to 8 m
+    cams, pts = [], []
+    for y in np.linspace(5, 45, 40):
+        c = np.array([10.0, y, 2.0])
+        for _ in range(10):
+            cams.append(c)
+            pts.append([30.0, y + rng.uniform(-2, 2), rng.uniform(0.5, 8.0)])
+    cams, pts = np.array(cams), np.array(pts)
+    cv = carve.carve(dsm, T, pts, cams, margin_m=1.5, tol_m=1.0, min_rays=2)
+    cols = np.flatnonzero(np.isfinite(cv.ceiling[50]))
+    # the fattened strip (x 20..30 m) is carved, down to below 8.5 m; the roof (x >= 30) is not
+    assert cols.min() <= 42 and cols.max() < 60
+    assert np.isfinite(cv.ceiling[20:80, 42:57]).mean() > 0.9
+    assert np.nanmax(cv.ceiling[20:80, 42:57]) < 8.5 and not np.isfinite(cv.ceiling[:, 60:]).any()
+
+    # applied in the fusion: satellite points there come down, elsewhere they stay
+    rows, cc = np.mgrid[0:100, 0:100]
+    x, y = T @ (cc.ravel() + 0.5, rows.ravel() + 0.5)
+    sat = PointCloud(np.c_[x, y, dsm.ravel()])
+    road = PointCloud(np.c_[np.linspace(11, 18, 50), np.full(50, 25.0), np.zeros(50)])
+    fused, _, stats = fusion.fuse(sat, road, 1.0, cv, T)
+    assert stats["satellite_points_lowered"] == cv.cells
+    s = fused.xyz[fused.source == 0]
+    in_strip = (s[:, 0] > 21) & (s[:, 0] < 28.5) & (s[:, 1] > 10) & (s[:, 1] < 40)
+    assert np.mean(s[in_strip, 2] < 8.5) > 0.9
+    assert np.all(s[s[:, 0] > 30.25, 2] == 12.0)

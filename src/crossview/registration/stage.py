@@ -24,7 +24,7 @@ from crossview.errors import InputError
 from crossview.geometry.transforms import SE3, Sim3, umeyama, umeyama_2d
 from crossview.io.atomic import atomic_path, write_json
 from crossview.io.pointcloud import SOURCE_GROUND, PointCloud, read_las, write_las
-from crossview.registration import boundary, export, fusion, icp, pose_refine
+from crossview.registration import boundary, carve, export, fusion, icp, pose_refine
 from crossview.registration import ground_buildings as gb
 from crossview.registration import local_search as ls
 from crossview.registration import overview_buildings as ob
@@ -371,8 +371,16 @@ def run(ctx) -> None:
     with rep.phase("fusion"):
         sat = inp.satellite
         sat = PointCloud(sat.xyz, sat.rgb, fusion.dsm_normals(sat.xyz, inp.dsm, inp.transform), sat.source)
-        fused, replaced = fusion.fuse(sat, registered, cfg.fusion_cell_m)
-    rep.counts.update(satellite_points_replaced=replaced, fused_points=len(fused), ground_points=len(registered))
+        carving = None
+        if cfg.carve_free_space:
+            centre_of = {im.image_id: poses_utm[int(f)].t for im, f in zip(inp.model.images, image_frame)}
+            cams, pts = carve.first_camera_centres(registered.visibility, centre_of, len(registered))
+            carving = carve.carve(inp.dsm, inp.transform, reg_xyz[pts], cams, margin_m=cfg.carve_margin_m,
+                                  tol_m=cfg.carve_tolerance_m, min_rays=cfg.carve_min_rays)
+            rep.counts.update(carve_rays=carving.rays, carved_cells=carving.cells)
+        fused, replaced, carved = fusion.fuse(sat, registered, cfg.fusion_cell_m, carving, inp.transform)
+    rep.counts.update(satellite_points_replaced=replaced, fused_points=len(fused), ground_points=len(registered),
+                      **carved)
 
     with rep.phase("write"):
         from crossview.io.trajectory import write_tum
