@@ -153,7 +153,7 @@ _KEY_METRICS = (
     ("combined", "band_satellite_dsm_rmse_m", "... where the ground saw: satellite", "{:.3f} m"),
     ("combined", "band_dsm_rmse_m", "... where the ground saw: combined", "{:.3f} m"),
     ("combined", "model_satellite_dsm_rmse_m", "model cells: satellite DSM RMSE", "{:.3f} m"),
-    ("combined", "model_dsm_rmse_m", "model cells: combined model (mesh) RMSE", "{:.3f} m"),
+    ("combined", "model_dsm_rmse_m", "model cells: combined model (mesh)", "{:.3f} m"),
     ("combined", "band_model_satellite_dsm_rmse_m", "... where the ground saw: satellite", "{:.3f} m"),
     ("combined", "band_model_dsm_rmse_m", "... where the ground saw: model", "{:.3f} m"),
     ("mesh", "fscore_in_dsm_frame", "mesh F-score (DSM frame)", "{:.3f}"),
@@ -166,7 +166,7 @@ def key_metrics(metrics: dict) -> list[str]:
     for group, key, label, fmt in _KEY_METRICS:
         v = metrics.get(group, {}).get(key)
         if v is not None:
-            out.append(f"  {label:<38}{fmt.format(v)}")
+            out.append(f"  {label:<40}{fmt.format(v)}")
     return out
 
 

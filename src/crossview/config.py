@@ -191,8 +191,10 @@ class RegistrationConfig(_Section):
     anchor_max_shift_m: float = Field(3.0, gt=0, description="a segment disagreeing more with its neighbours is not an anchor")
     terrain_max_tophat_m: float = Field(1.5, gt=0, description="DSM cells this close to the opened DSM (and off buildings) are terrain")
     fusion_cell_m: float = Field(1.0, gt=0, description="voxel where ground points replace satellite points")
-    carve_free_space: bool = Field(True, description="satellite points under which ground camera rays passed "
-                                   "are lowered to the lowest such ray (or dropped over ground points)")
+    carve_free_space: bool = Field(False, description="satellite points under which ground camera rays passed "
+                                   "are lowered to the lowest such ray (or dropped over ground points); off: "
+                                   "with the medium chain's 2.7 m registration error it made the combined DSM "
+                                   "worse (docs/registration.md)")
     carve_margin_m: float = Field(1.5, ge=0, description="rays stop this short of their point (registration "
                                   "error must not cut into the roof behind a façade)")
     carve_tolerance_m: float = Field(1.0, ge=0, description="a ray must pass this far under the satellite surface")

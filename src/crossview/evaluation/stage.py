@@ -238,8 +238,10 @@ def _mesh_on_truth_grid(ws: Workspace, truth) -> np.ndarray | None:
     origin = np.asarray(LocalFrame.load(ws.mesh("offset.json")).origin, np.float64)
     rows, cols = np.mgrid[0:truth.shape[0], 0:truth.shape[1]]
     x, y = truth.transform @ (cols + 0.5, rows + 0.5)
-    z = RayCaster(m.vertices, m.faces).heights_from_above(np.asarray(x) - origin[0], np.asarray(y) - origin[1])
-    return z + origin[2]
+    with np.errstate(divide="ignore", invalid="ignore"):       # a ray along a wall's plane: no height there
+        z = RayCaster(m.vertices, m.faces).heights_from_above(np.asarray(x) - origin[0], np.asarray(y) - origin[1])
+    z = z + origin[2]
+    return np.where(np.isfinite(z), z, np.nan)
 
 
 def highest_per_cell(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray:
