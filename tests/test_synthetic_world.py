@@ -164,8 +164,8 @@ def test_demo_runs_what_exists_and_names_the_rest(synth_ws):
     # registration was once 82 m off with every stage "ran").
     m = json.loads((root / "evaluation" / "metrics.json").read_text())
     assert m["satellite"]["completeness"] > 0.4
-    # ground ATE on this city: 0.43-0.71 % (its video still differs between generations in
-    # the first GOP, an open bug); it was 22 % before the self-calibration guard
+    # ground ATE on this city: 0.28 % with the GPS prior, 0.29 % without (0.43-0.71 % while
+    # the video still differed between generations); it was 22 % before the self-calibration guard
     assert m["ground"]["ate_pct"] < 2.0 and m["ground"]["frames_registered"] >= 0.95 * m["ground"]["frames"]
     assert m["registration"]["rmse_in_dsm_frame_m"] < 6.0
     assert m["mesh"]["fscore_in_dsm_frame"] > 0.3
