@@ -93,7 +93,7 @@ def test_free_space_carving_lowers_a_fattened_edge_and_spares_the_roof():
     x, y = T @ (cc.ravel() + 0.5, rows.ravel() + 0.5)
     sat = PointCloud(np.c_[x, y, dsm.ravel()])
     road = PointCloud(np.c_[np.linspace(11, 18, 50), np.full(50, 25.0), np.zeros(50)])
-    fused, _, stats = fusion.fuse(sat, road, 1.0, cv, T)
+    fused, _, stats = fusion.fuse(sat, road, 1.0, cv)
     assert stats["satellite_points_lowered"] == cv.cells
     s = fused.xyz[fused.source == 0]
     in_strip = (s[:, 0] > 21) & (s[:, 0] < 28.5) & (s[:, 1] > 10) & (s[:, 1] < 40)

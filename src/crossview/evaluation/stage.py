@@ -237,7 +237,7 @@ def _mesh_on_truth_grid(ws: Workspace, truth) -> np.ndarray | None:
         return None
     origin = np.asarray(LocalFrame.load(ws.mesh("offset.json")).origin, np.float64)
     rows, cols = np.mgrid[0:truth.shape[0], 0:truth.shape[1]]
-    x, y = truth.transform @ (cols + 0.5, rows + 0.5)
+    x, y = truth.xy_of(cols, rows)
     with np.errstate(divide="ignore", invalid="ignore"):       # a ray along a wall's plane: no height there
         z = RayCaster(m.vertices, m.faces).heights_from_above(np.asarray(x) - origin[0], np.asarray(y) - origin[1])
     z = z + origin[2]

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crossview.geometry.path_warp import arc_length, fit_smooth_warp
-from crossview.geometry.transforms import SE3, Sim3, pose_under, umeyama_2d
+from crossview.geometry.transforms import SE3, Sim3, pose_under, rotation_from_axis_angle, umeyama_2d
 
 MAX_FIX_GAP_S = 5.0          # a keyframe farther in time from its nearest fixes gets no prior
 MIN_SPREAD_M = 10.0          # fixes spanning less than this sideways (a straight line) fix no rotation
@@ -95,12 +95,10 @@ def level_rotation(rotations: np.ndarray) -> np.ndarray | None:
     if up @ rotations[:, 1, :].mean(0) > 0:      # camera y points down
         up = -up
     v = np.cross(up, [0.0, 0.0, 1.0])
-    sn, cs = np.linalg.norm(v), float(up[2])
+    sn = np.linalg.norm(v)
     if sn < 1e-12:
-        return np.eye(3) if cs > 0 else np.diag([1.0, -1.0, -1.0])
-    k = v / sn
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + sn * Kx + (1 - cs) * Kx @ Kx
+        return np.eye(3) if up[2] > 0 else np.diag([1.0, -1.0, -1.0])
+    return rotation_from_axis_angle(v / sn * np.arctan2(sn, up[2]))
 
 
 def align(centres: np.ndarray, rotations: np.ndarray, times: np.ndarray, track: GpsTrack
@@ -133,10 +131,8 @@ def align(centres: np.ndarray, rotations: np.ndarray, times: np.ndarray, track: 
     keep = res <= max(3.0 * track.sigma_m, np.median(res) * 3.0)
     if keep.sum() >= 10:
         T = umeyama_2d(lev[idx[keep], :2], g[idx[keep], :2])
-    Rz = np.eye(3)
-    Rz[:2, :2] = T.R
     dz = float(np.median(g[idx, 2] - T.s * lev[idx, 2]))
-    S = Sim3(Rz @ R0, np.r_[T.t, dz], T.s)
+    S = T.to_sim3(dz).compose(Sim3(R0, np.zeros(3)))
     c1 = S.apply(centres)
     rms_rigid = float(np.sqrt(np.mean(np.sum((c1[idx, :2] - g[idx, :2]) ** 2, axis=1))))
 
@@ -145,14 +141,8 @@ def align(centres: np.ndarray, rotations: np.ndarray, times: np.ndarray, track: 
     warp, _ = fit_smooth_warp(s[idx], origin, c1[idx, :2], g[idx, :2], np.arange(len(idx)), float(s[-1]),
                               spacing_m=WARP_SPACING_M, smoothness=WARP_SMOOTHNESS, inlier_m=track.sigma_m,
                               reject_m=4.0 * track.sigma_m)
-    per = []
-    for k, w in enumerate(warp.at(s)):
-        # heading and scale about the keyframe's own centre; heights keep their level
-        Rw = np.eye(3)
-        Rw[:2, :2] = w.R
-        c = c1[k]
-        moved = np.r_[w.apply(c[None, :2])[0], c[2]]
-        per.append(Sim3.compose(Sim3(Rw, moved - w.s * Rw @ c, w.s), S))
+    # heading and scale about the keyframe's own centre: its height keeps its level
+    per = [w.to_sim3((1 - w.s) * c1[k, 2]).compose(S) for k, w in enumerate(warp.at(s))]
     c2 = np.array([T_k.apply(centres[k][None])[0] for k, T_k in enumerate(per)])
     rms_warped = float(np.sqrt(np.mean(np.sum((c2[idx, :2] - g[idx, :2]) ** 2, axis=1))))
     priors = {int(k): np.r_[g[k, :2], c2[k, 2]] for k in idx.tolist()}

@@ -22,10 +22,19 @@ import numpy as np
 CHUNK_SAMPLES = 2_000_000
 
 
+def cell_index(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray:
+    """Flat index (row * W + col) of the grid cell under each point, -1 off the grid."""
+    inv = ~transform
+    col = np.floor(inv.a * xyz[:, 0] + inv.b * xyz[:, 1] + inv.c).astype(np.int64)
+    row = np.floor(inv.d * xyz[:, 0] + inv.e * xyz[:, 1] + inv.f).astype(np.int64)
+    ok = (col >= 0) & (row >= 0) & (col < shape[1]) & (row < shape[0])
+    return np.where(ok, row * shape[1] + col, -1)
+
+
 @dataclass(frozen=True)
 class Carving:
     ceiling: np.ndarray          # (H, W) lowest passing ray height per carved cell, NaN elsewhere
-    votes: np.ndarray            # (H, W) rays that passed under the surface
+    transform: object            # the DSM grid's affine
     rays: int
 
     @property
@@ -37,54 +46,34 @@ def carve(dsm: np.ndarray, transform, points: np.ndarray, centres: np.ndarray, *
           tol_m: float = 1.0, min_rays: int = 2, step_m: float | None = None) -> Carving:
     """dsm (H, W) on `transform` (north-up affine), rays from centres[i] to points[i] (n, 3)."""
     H, W = dsm.shape
-    gsd = abs(transform.a)
-    step = step_m or gsd / 2
-    inv = ~transform
+    step = step_m or abs(transform.a) / 2
     d = points - centres
     length = np.linalg.norm(d, axis=1)
     usable = length - margin_m
     ok = np.isfinite(usable) & (usable > step)
     c0, d, usable = centres[ok], d[ok] / length[ok, None], usable[ok]
     n_s = np.floor(usable / step).astype(np.int64)
+    n_rays = len(n_s)
     votes = np.zeros(H * W, np.int64)
     lowest = np.full(H * W, np.inf)
     flat = dsm.ravel()
     starts = np.r_[0, np.cumsum(n_s)]
     i = 0
-    while i < len(n_s):
+    while i < n_rays:
         # rays [i, j) whose samples fit one chunk
-        j = int(np.searchsorted(starts, starts[i] + CHUNK_SAMPLES, side="right")) - 1
-        j = max(j, i + 1)
+        j = max(int(np.searchsorted(starts, starts[i] + CHUNK_SAMPLES, side="right")) - 1, i + 1)
         cnt = n_s[i:j]
         ray = np.repeat(np.arange(i, j), cnt)
-        k = np.arange(cnt.sum()) - np.repeat(starts[i:j] - starts[i], cnt)
-        t = (k + 1) * step
+        t = (np.arange(cnt.sum()) - np.repeat(starts[i:j] - starts[i], cnt) + 1) * step
         p = c0[ray] + d[ray] * t[:, None]
-        col = np.floor(inv.a * p[:, 0] + inv.b * p[:, 1] + inv.c).astype(np.int64)
-        row = np.floor(inv.d * p[:, 0] + inv.e * p[:, 1] + inv.f).astype(np.int64)
-        inside = (col >= 0) & (row >= 0) & (col < W) & (row < H)
-        cell = row[inside] * W + col[inside]
-        z = p[inside, 2]
-        ray = ray[inside]
+        cell = cell_index(p, transform, (H, W))
+        inside = cell >= 0
+        cell, z, ray = cell[inside], p[inside, 2], ray[inside]
         under = np.isfinite(flat[cell]) & (z < flat[cell] - tol_m)
         # one vote per ray and cell
-        key = np.unique(cell[under] * len(n_s) + ray[under])
-        np.add.at(votes, key // len(n_s), 1)
+        key = np.unique(cell[under] * n_rays + ray[under])
+        votes += np.bincount(key // n_rays, minlength=H * W)
         np.minimum.at(lowest, cell[under], z[under])
         i = j
     ceiling = np.where(votes >= min_rays, lowest, np.nan).reshape(H, W)
-    return Carving(ceiling, votes.reshape(H, W), int(len(n_s)))
-
-
-def first_camera_centres(visibility, image_centres: dict[int, np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per point the centre of the first camera in its visibility that has one:
-    (centres (m, 3), point indices (m,))."""
-    if visibility is None:
-        return np.zeros((0, 3)), np.zeros(0, np.int64)
-    counts = visibility.counts
-    has = np.flatnonzero(counts > 0)
-    first = visibility.ids[visibility.offsets[has]]
-    known = np.array([int(i) in image_centres for i in first.tolist()], bool)
-    has, first = has[known], first[known]
-    c = np.array([image_centres[int(i)] for i in first.tolist()]).reshape(-1, 3)
-    return c, has
+    return Carving(ceiling, transform, n_rays)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from crossview.io.pointcloud import SOURCE_GROUND, SOURCE_SATELLITE, PointCloud, Visibility
+from crossview.registration.carve import cell_index
 
 
 def _voxel_keys(xyz: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
@@ -43,11 +44,9 @@ def dsm_normals(xyz: np.ndarray, dsm: np.ndarray, transform) -> np.ndarray:
     return (n / np.linalg.norm(n, axis=1, keepdims=True)).astype(np.float32)
 
 
-def fuse(satellite: PointCloud, ground: PointCloud, cell_m: float, carving=None, transform=None
-         ) -> tuple[PointCloud, int, dict]:
+def fuse(satellite: PointCloud, ground: PointCloud, cell_m: float, carving=None) -> tuple[PointCloud, int, dict]:
     """Satellite points outside the ground's voxels, then every ground point; sources
-    labelled, satellite points with no cameras. With a `carve.Carving` on the DSM grid
-    (`transform`), a satellite point above its cell's free-space ceiling is dropped
+    labelled, satellite points with no cameras. With a `carve.Carving`, a satellite point above its cell's free-space ceiling is dropped
     when ground points lie in that cell below the ceiling (they are the surface
     there), else lowered to the ceiling. Returns the cloud, how many satellite points
     the voxels replaced, and the carving counts."""
@@ -55,7 +54,7 @@ def fuse(satellite: PointCloud, ground: PointCloud, cell_m: float, carving=None,
     sat = satellite.subset(~drop)
     stats = {"satellite_points_lowered": 0, "satellite_points_carved_out": 0}
     if carving is not None and len(sat):
-        sat, stats = _apply_carving(sat, ground, carving, transform)
+        sat, stats = _apply_carving(sat, ground, carving)
     n = len(sat)
     rgb = sat.rgb if sat.rgb is not None else np.full((n, 3), 128, np.uint8)
     g_rgb = ground.rgb if ground.rgb is not None else np.full((len(ground), 3), 128, np.uint8)
@@ -69,22 +68,13 @@ def fuse(satellite: PointCloud, ground: PointCloud, cell_m: float, carving=None,
     return fused, int(drop.sum()), stats
 
 
-def _cells(xyz: np.ndarray, transform, shape) -> np.ndarray:
-    """Flat cell index per point, -1 off the grid."""
-    inv = ~transform
-    col = np.floor(inv.a * xyz[:, 0] + inv.b * xyz[:, 1] + inv.c).astype(np.int64)
-    row = np.floor(inv.d * xyz[:, 0] + inv.e * xyz[:, 1] + inv.f).astype(np.int64)
-    ok = (col >= 0) & (row >= 0) & (col < shape[1]) & (row < shape[0])
-    return np.where(ok, row * shape[1] + col, -1)
-
-
-def _apply_carving(sat: PointCloud, ground: PointCloud, carving, transform) -> tuple[PointCloud, dict]:
+def _apply_carving(sat: PointCloud, ground: PointCloud, carving) -> tuple[PointCloud, dict]:
     shape = carving.ceiling.shape
     ceil = carving.ceiling.ravel()
-    sc = _cells(sat.xyz, transform, shape)
+    sc = cell_index(sat.xyz, carving.transform, shape)
     cz = np.where(sc >= 0, ceil[np.maximum(sc, 0)], np.nan)
     above = np.isfinite(cz) & (sat.xyz[:, 2] > cz)
-    gc = _cells(ground.xyz, transform, shape)
+    gc = cell_index(ground.xyz, carving.transform, shape)
     gz_ok = (gc >= 0) & (ground.xyz[:, 2] <= ceil[np.maximum(gc, 0)])
     ground_cells = np.zeros(len(ceil), bool)
     ground_cells[gc[gz_ok]] = True

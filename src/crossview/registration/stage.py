@@ -348,10 +348,10 @@ def run(ctx) -> None:
                     corrections[int(f)] = refined.poses[im.image_id].inverse().compose(target)
             # frames the adjustment did not hold (no keypoints) move with the nearest one it did
             done = np.array(sorted(corrections), np.int64)
-            for f in np.setdiff1d(np.unique(image_frame), done).tolist() if len(done) else []:
-                j = int(np.clip(np.searchsorted(done, f), 1, len(done) - 1)) if len(done) > 1 else 0
-                near = done[j] if len(done) == 1 or abs(done[j] - f) < abs(done[j - 1] - f) else done[j - 1]
-                corrections[int(f)] = corrections[int(near)]
+            rest = np.setdiff1d(np.unique(image_frame), done)
+            if len(done) and len(rest):
+                near = done[np.abs(rest[:, None] - done[None, :]).argmin(axis=1)]
+                corrections.update({int(f): corrections[int(g)] for f, g in zip(rest, near)})
             for f, C in corrections.items():
                 sel = point_frame == f
                 reg_xyz[sel] = C.apply(reg_xyz[sel])
@@ -373,12 +373,12 @@ def run(ctx) -> None:
         sat = PointCloud(sat.xyz, sat.rgb, fusion.dsm_normals(sat.xyz, inp.dsm, inp.transform), sat.source)
         carving = None
         if cfg.carve_free_space:
-            centre_of = {im.image_id: poses_utm[int(f)].t for im, f in zip(inp.model.images, image_frame)}
-            cams, pts = carve.first_camera_centres(registered.visibility, centre_of, len(registered))
-            carving = carve.carve(inp.dsm, inp.transform, reg_xyz[pts], cams, margin_m=cfg.carve_margin_m,
+            # each ray from the camera the point moves with (its first)
+            cams = np.array([p.t for p in poses_utm])[point_frame]
+            carving = carve.carve(inp.dsm, inp.transform, reg_xyz, cams, margin_m=cfg.carve_margin_m,
                                   tol_m=cfg.carve_tolerance_m, min_rays=cfg.carve_min_rays)
             rep.counts.update(carve_rays=carving.rays, carved_cells=carving.cells)
-        fused, replaced, carved = fusion.fuse(sat, registered, cfg.fusion_cell_m, carving, inp.transform)
+        fused, replaced, carved = fusion.fuse(sat, registered, cfg.fusion_cell_m, carving)
     rep.counts.update(satellite_points_replaced=replaced, fused_points=len(fused), ground_points=len(registered),
                       **carved)
 
