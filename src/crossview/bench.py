@@ -52,9 +52,10 @@ def prepare(stage: str, scene: str, seed: int, executor: Executor) -> Workspace:
     from crossview.synthetic.generate import is_current
 
     world_dir = cache_root() / f"{scene}-{seed}" / "world"
-    if world_dir.exists() and not is_current(world_dir, scene, seed):
+    if world_dir.exists() and not is_current(world_dir, scene, seed, video=False):
         shutil.rmtree(world_dir)              # a cache from an older generator: rebuild it
-    generate(world_dir, scene, seed, executor)
+    # a cache without the video is completed by the first bench that needs it
+    generate(world_dir, scene, seed, executor, video=isolated.needs_video(stage))
     run_dir = cache_root() / f"{scene}-{seed}" / f"run-{stage}"
     if run_dir.exists():
         shutil.rmtree(run_dir)

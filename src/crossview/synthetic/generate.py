@@ -169,48 +169,60 @@ def world_marker(scene: str, seed: int) -> dict:
     return {"scene": scene, "seed": seed, "crossview_version": __version__, "truth_version": TRUTH_VERSION}
 
 
-def is_current(root: Path, scene: str, seed: int) -> bool:
-    """True when `root` holds this very world, as this version writes it."""
+def is_current(root: Path, scene: str, seed: int, *, video: bool = True) -> bool:
+    """True when `root` holds this very world, as this version writes it; with
+    `video=False` the satellite part is enough (a world generated without the video)."""
     marker = Workspace(root).truth("synth.json")
     if not marker.exists():
         return False
     want = world_marker(scene, seed)
     got = json.loads(marker.read_text())
-    return {k: got.get(k) for k in want} == want
+    return {k: got.get(k) for k in want} == want and (not video or bool(got.get("video")))
 
 
-def generate(root: Path, scene: str, seed: int, executor: Executor) -> dict:
+def generate(root: Path, scene: str, seed: int, executor: Executor, *, video: bool = True) -> dict:
+    """The world in `root`: satellite images, truth DSM and scene, config; then, with
+    `video`, the ground video, drive truth and GPS, by far the most expensive part.
+
+    The marker (truth/synth.json) is written after each part; `"video": null` records a
+    world without the video, which a later call with `video=True` completes (the same
+    files as one whole generation)."""
     ws = Workspace(root)
     marker = ws.truth("synth.json")
     want = world_marker(scene, seed)
-    if is_current(root, scene, seed):
+    if is_current(root, scene, seed, video=video):
         log.info("synthetic %s/%d already in %s", scene, seed, ws.root)
         return json.loads(marker.read_text())
-    if ws.satellite_images() or ws.ground_videos() or ws.ground_frames():
-        raise InputError("folder already holds inputs of another world; use an empty folder", ws.root)
+    from crossview.io.atomic import write_json
+    from crossview.synthetic import truth as truth_io
+
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     w = TruthWorld(scene, seed)
-    timings["city_s"] = time.perf_counter() - t0
-    from crossview.synthetic import truth as truth_io
-
-    t = time.perf_counter()
-    views = get_views(scene, seed)
-    sat = truth_io.write_satellite_inputs(ws, w, views, _render_full_views(executor, scene, seed, views))
-    timings["satellite_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    dsm_info = truth_io.write_truth_dsm(ws, w, _truth_dsm(executor, scene, seed, w), DSM_GSD)
-    truth_io.write_truth_scene(ws, w, views)
-    timings["truth_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    video = _write_video(ws, executor, scene, seed, w)
-    timings["video_s"] = time.perf_counter() - t
-    truth_io.write_config(ws, scene)
-    # the marker holds no timings: the same scene and seed must give identical files
-    summary = {**want, "views": sat, "dsm": dsm_info, "video": video}
-    from crossview.io.atomic import write_json
-
-    write_json(marker, summary)
+    if is_current(root, scene, seed, video=False):
+        summary = json.loads(marker.read_text())          # the satellite part is there: add the video
+        log.info("synthetic %s/%d in %s has no video yet: adding it", scene, seed, ws.root)
+    else:
+        if ws.satellite_images() or ws.ground_videos() or ws.ground_frames():
+            raise InputError("folder already holds inputs of another world; use an empty folder", ws.root)
+        timings["city_s"] = time.perf_counter() - t0
+        t = time.perf_counter()
+        views = get_views(scene, seed)
+        sat = truth_io.write_satellite_inputs(ws, w, views, _render_full_views(executor, scene, seed, views))
+        timings["satellite_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        dsm_info = truth_io.write_truth_dsm(ws, w, _truth_dsm(executor, scene, seed, w), DSM_GSD)
+        truth_io.write_truth_scene(ws, w, views)
+        timings["truth_s"] = time.perf_counter() - t
+        truth_io.write_config(ws, scene)
+        # the marker holds no timings: the same scene and seed must give identical files
+        summary = {**want, "views": sat, "dsm": dsm_info, "video": None}
+        write_json(marker, summary)
+    if video:
+        t = time.perf_counter()
+        summary = {**summary, "video": _write_video(ws, executor, scene, seed, w)}
+        timings["video_s"] = time.perf_counter() - t
+        write_json(marker, summary)
     timings["wall_s"] = time.perf_counter() - t0
     log.info("synthetic %s/%d written to %s in %.1f s (%s)", scene, seed, ws.root, timings["wall_s"],
              ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))

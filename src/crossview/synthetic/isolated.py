@@ -245,6 +245,16 @@ def mesh_for_texturing(ws: Workspace, world, drive, K: Intrinsics) -> None:
     _cameras_model(ws.registration("cameras"), K, drive, kept, utm)
 
 
+# Stages whose isolated inputs and evaluation read only the satellite images, the truth
+# DSM, mesh and frame: their bench world needs no video (nor the drive truth and GPS
+# written with it); `fused_for_meshing` casts the drive's rays into the world itself.
+VIDEO_FREE_STAGES = ("satellite", "mesh")
+
+
+def needs_video(stage: str) -> bool:
+    return stage not in VIDEO_FREE_STAGES
+
+
 def prepare_for(stage: str, ws: Workspace, scene: str, seed: int, executor: Executor) -> None:
     """Write the upstream outputs `stage` reads, from the truth."""
     from crossview.synthetic.generate import SIZES, _seed, get_drive
