@@ -8,7 +8,7 @@ from scipy.ndimage import gaussian_filter, map_coordinates
 
 from crossview.config import SgmConfig
 from crossview.satellite.sgbm_baseline import match_sgbm
-from crossview.satellite.sgm import match
+from crossview.satellite.sgm import cross_check, match
 
 
 def texture(h, w, seed=0, pad=0):
@@ -152,6 +152,33 @@ def test_step_edge_and_occluded_band():
     assert bv < 0.03 and ba < 0.1
     band = res.disparity[16:-16, 122:134]
     assert np.isnan(band).mean() > 0.8  # left-right check removes the occluded band
+
+
+def test_cross_check_keeps_only_disparities_the_right_matching_returns():
+    left = np.full((2, 12), 3.0, np.float32)
+    left[1, 4] = np.nan
+    right = np.full((2, 12), -3.0, np.float32)
+    right[0, 5:7] = -1.0                # pixels 2, 3 of row 0 land there and come back wrong
+    right[1, 9] = np.nan                # pixel 6 of row 1 lands on no right disparity
+    cross_check(left, right, 1.0)
+    bad = ~np.isfinite(left)
+    assert bad[0].tolist() == [False, False, True, True] + [False] * 5 + [True] * 3   # 9..11 leave the image
+    assert np.flatnonzero(bad[1]).tolist() == [4, 6, 9, 10, 11]
+
+
+def test_independent_left_right_check_empties_more_of_the_occlusions():
+    """The second matching from the right image (the default) keeps fewer occluded
+    pixels and fewer wrong ones than the check read from the left's summed volume."""
+    disp_fn, roofs = city_scene(256, 320, seed=1, n_boxes=12)
+    l, r, truth, occ = render_pair(disp_fn, 256, 320, seed=1, low_texture=roofs)
+    region = _interior(l.shape, 16)
+    out = {}
+    for mode in ("volume", "independent"):
+        d = match(l, r, -45, 65, CFG.model_copy(update={"lr_check": mode})).disparity
+        out[mode] = (bad_rate(d, truth, region & ~occ)[0], np.isfinite(d[region & occ]).mean())
+    assert CFG.lr_check == "independent"
+    assert out["independent"][0] < 0.8 * out["volume"][0]
+    assert out["independent"][1] < 0.6 * out["volume"][1]
 
 
 def test_masks_respected():

@@ -40,8 +40,9 @@ def test_satellite_stage_on_the_small_city(synth_ws, tmp_path):
     assert rep["counts"]["disparity_evaluations"] > 0 and "dense_matching" in rep["timings_s"]
     assert run_cli("evaluate", ws).returncode == 0
     m = json.loads((ws / "evaluation" / "metrics.json").read_text())["satellite"]
-    # the small city's measured numbers with margin (bench: median 0.15 m, within-1 m share 0.61)
-    assert m["dsm_median_abs_m"] < 0.4 and m["completeness"] > 0.5, m
+    # the independent left-right check trades cells for blunders: 3.10 m / 54.8 % within 1 m
+    # with the check read from one summed volume, 2.57 m / 49.3 % with it
+    assert m["dsm_median_abs_m"] < 0.4 and m["completeness"] > 0.45 and m["dsm_rmse_m"] < 2.9, m
     ndvi = rasterio.open(sat / "ndvi.tif").read(1)
     assert np.nanmax(ndvi) > 0.5 and np.nanmin(ndvi) < 0.2         # trees and roofs both there
 

@@ -40,6 +40,9 @@ class SgmConfig(_Section):
     p2: float = Field(120.0, gt=0, description="penalty for larger disparity jumps")
     pyramid_levels: int = Field(3, ge=1, le=8, description="hierarchical SGM levels (coarse to fine)")
     lr_max_diff_px: float = Field(1.0, ge=0, description="left-right consistency tolerance")
+    lr_check: Literal["volume", "independent"] = Field(
+        "independent", description="left-right check against the right disparities read from the same summed volume, "
+        "or against a second matching with the right image as reference (twice the time)")
     subpixel: bool = True
     tile_size_px: int = Field(1024, ge=128, le=8192)
     tile_overlap_px: int = Field(64, ge=0, le=1024)
