@@ -62,32 +62,6 @@ def test_point_to_plane_icp_recovers_a_small_motion():
     assert res.rmse_m < 0.05
 
 
-def test_height_only_icp_fixes_height_and_tilt_and_keeps_plan_and_heading():
-    """free="height": the tilt and height of a known motion are undone, its plan shift
-    and heading are left as they were (GPS holds those in the fallback)."""
-    rng = np.random.default_rng(3)
-    dst, nrm = _box_scene(rng)
-    src_true = _box_scene(np.random.default_rng(4))[0]
-    mu = src_true.mean(0)
-    tilt = SE3(rotation_from_axis_angle(np.radians([0.6, -0.5, 0.0])), np.array([0.0, 0.0, 0.7]))
-    plan = SE3(rotation_from_axis_angle(np.radians([0.0, 0.0, 1.5])), np.array([0.9, -0.6, 0.0]))
-    # the source is tilted and lifted, then shifted and turned in plan (about its centroid)
-    moved = (src_true - mu) @ tilt.R.T + tilt.t
-    src = moved @ plan.R.T + plan.t + mu
-    res = icp.point_to_plane(src, dst, nrm, max_distance_m=5.0, iterations=50, free="height")
-    R = res.transform.R
-    assert abs(np.degrees(np.arctan2(R[1, 0], R[0, 0]))) < 0.05        # no heading change
-    back = res.transform.apply(src)
-    expect = (src_true - mu) @ plan.R.T + plan.t + mu                    # only the plan motion is left
-    rms = lambda a: np.sqrt(np.mean(np.sum((a - expect) ** 2, axis=1)))  # noqa: E731
-    # (not exact: on the slanted roof the plan shift the fit may not undo looks like height)
-    assert rms(back) < 0.15 and rms(src) > 0.7
-    full = icp.point_to_plane(src, dst, nrm, max_distance_m=5.0, iterations=50)
-    assert np.sqrt(np.mean(np.sum((full.transform.apply(src) - src_true) ** 2, axis=1))) < 0.05
-    with np.testing.assert_raises(ValueError):
-        icp.point_to_plane(src, dst, nrm, free="plan")
-
-
 def test_free_space_carving_lowers_a_fattened_edge_and_spares_the_roof():
     from rasterio.transform import Affine
 

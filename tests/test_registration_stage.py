@@ -91,23 +91,16 @@ def test_register_refuses_a_degenerate_ground_cloud(small_ws, tmp_path):
 
 def test_too_few_segments_with_gps_fall_back_to_gps_and_icp(small_ws, tmp_path):
     """Below `min_matched_segments` the boundary match is not trusted: with a GPS
-    track the cameras are the GPS start with height and tilt from ICP, said in the
-    report; the full ICP baseline is written beside it."""
-    from crossview.geometry.transforms import Sim3
+    track the cameras are the GPS start refined by ICP, said in the report."""
     from crossview.io.trajectory import read_tum
 
     ws = _with_config(small_ws, tmp_path / "ws", min_matched_segments=10_000)
     assert ws.gps_path.exists()
     rep = _run(ws)
-    assert rep.counts["method"] == "gps + icp height (too little façade evidence)"
-    assert rep.extra["icp_height"]["inliers"] > 1000
-    _, ground = read_tum(ws.ground("trajectory.tum"))
+    assert rep.counts["method"].startswith("gps + icp")
     _, ours = read_tum(ws.registration("trajectory_utm.tum"))
-    assert ws.registration("trajectory_utm_icp.tum").exists()
-    S = Sim3.from_dict(json.loads(ws.registration("transforms.json").read_text())["applied_sim3"])
-    # before the pose refinement moves them by centimetres, the cameras went by the recorded transform
-    assert np.sqrt(np.mean(np.sum((S.apply(np.array([p.t for p in ground])) - [p.t for p in ours]) ** 2,
-                                  axis=1))) < 0.5
+    _, icp = read_tum(ws.registration("trajectory_utm_icp.tum"))
+    assert np.allclose([p.t for p in ours], [p.t for p in icp])
     from crossview.evaluation.stage import evaluate_registration
 
     assert evaluate_registration(ws)["rmse_m"] < 5.0
@@ -132,7 +125,7 @@ def test_no_facades_with_gps_fall_back_to_gps_and_icp(small_ws, tmp_path):
 
     rep = _run(ws)
     assert rep.counts["segments_total"] == 0 and "anchors" not in rep.counts
-    assert rep.counts["method"] == "gps + icp height (no building-boundary match)"
+    assert rep.counts["method"] == "gps + icp (no building-boundary match)"
     assert "façade" in rep.extra["boundary_failure"]
     doc = json.loads(ws.registration("transforms.json").read_text())
     assert doc["method"] == rep.counts["method"]
@@ -155,7 +148,7 @@ def test_a_dsm_without_buildings_with_gps_falls_back_to_gps_and_icp(small_ws, tm
     write_raster(ws.satellite("dsm.tif"), Raster(flat, r.transform, r.crs, float("nan"), ("height",)))
     rep = _run(ws)
     assert rep.counts["overview_segments"] == 0
-    assert rep.counts["method"] == "gps + icp height (no building-boundary match)"
+    assert rep.counts["method"] == "gps + icp (no building-boundary match)"
 
 
 def test_no_facades_without_gps_is_an_input_error(small_ws, tmp_path):

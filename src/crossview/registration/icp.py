@@ -4,12 +4,6 @@ One rigid correction of the whole ground cloud from the coarse start: nearest
 target points (cKDTree), a Gauss-Newton step on the linearised point-to-plane
 error (small-angle rotation), pairs beyond a distance gate ignored, the gate
 shrinking as the fit settles. No drift model: that is what the baseline lacks.
-
-`free="height"` solves only the height and the tilt (roll and pitch): what a
-satellite DSM's terrain and roofs fix well. Its building edges are fattened by one
-or two cells, which biases the plan position ICP finds (measured on the medium
-chain: 2.18 m from the truth after the GPS track, 2.50 m after full ICP; 2.16 m
-with the plan position and heading held).
 """
 from __future__ import annotations
 
@@ -29,15 +23,8 @@ class IcpResult:
     iterations: int
 
 
-_FREE = {"all": [0, 1, 2, 3, 4, 5], "height": [0, 1, 5]}     # of (rx, ry, rz, tx, ty, tz)
-
-
 def point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray, *, max_distance_m: float = 5.0,
-                   min_distance_m: float = 0.5, iterations: int = 30, tol: float = 1e-5,
-                   free: str = "all") -> IcpResult:
-    if free not in _FREE:
-        raise ValueError(f"free must be one of {sorted(_FREE)}, got {free!r}")
-    cols = _FREE[free]
+                   min_distance_m: float = 0.5, iterations: int = 30, tol: float = 1e-5) -> IcpResult:
     src = np.asarray(src, np.float64)
     dst = np.asarray(dst, np.float64)
     nrm = np.asarray(dst_normals, np.float64)
@@ -59,10 +46,9 @@ def point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray, *,
         # Tukey-like trimming in the normal direction keeps wrong-surface pairs out.
         s = max(1.4826 * np.median(np.abs(r)), 0.05)
         w = (np.abs(r) < 3 * s).astype(np.float64)
-        A = np.hstack([np.cross(pp, n), n])[:, cols]
-        H = (A * w[:, None]).T @ A + 1e-9 * np.eye(len(cols))
-        x = np.zeros(6)
-        x[cols] = np.linalg.solve(H, -(A * w[:, None]).T @ r)
+        A = np.hstack([np.cross(pp, n), n])
+        H = (A * w[:, None]).T @ A + 1e-9 * np.eye(6)
+        x = np.linalg.solve(H, -(A * w[:, None]).T @ r)
         dR = rotation_from_axis_angle(x[:3])
         R, t = dR @ R, dR @ t + x[3:]
         rmse = float(np.sqrt(np.sum(w * r * r) / max(w.sum(), 1)))

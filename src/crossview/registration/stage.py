@@ -11,8 +11,8 @@ search needs no position, but it also needs many segments to be unambiguous, and
 short drive past a few walls gives it two (the small city: 82 m off without the
 fix, the walls slid onto other buildings). When the boundaries give too little
 evidence (fewer than `min_matched_segments`, none at all, or a result far from the
-GPS track) the GPS track with height and tilt from point-to-plane ICP is used, and
-said; without GPS no evidence is an input error.
+GPS track) the GPS track refined by point-to-plane ICP is used, and said; without
+GPS no evidence is an input error.
 """
 from __future__ import annotations
 
@@ -271,7 +271,7 @@ def run(ctx) -> None:
             raise InputError(str(e), paths[e.source]) from None
         # A drive past no wall, or walls that fit nothing, still has its GPS track:
         # the same fallback as for too few segments, rather than no result at all.
-        log.warning("registration: %s: using the GPS track with height and tilt from point-to-plane ICP", e)
+        log.warning("registration: %s: using the GPS track refined by point-to-plane ICP", e)
         for k in ("anchors", "terrain_points", "vertical_reference"):
             rep.counts.pop(k, None)     # a partial boundary result is not what is applied
         rep.counts["segments_matched"] = 0
@@ -279,7 +279,7 @@ def run(ctx) -> None:
     frame_sim3 = b.frame_sim3 if b is not None else None
     matched = b.matched if b is not None else []
 
-    icp_poses, S_fallback = None, None
+    icp_poses, S_icp = None, None
     weak = b is None or len(matched) < cfg.min_matched_segments
     gps_gap = None if b is None else _gps_disagreement(inp, centres, frame_sim3)
     if gps_gap is not None:
@@ -290,45 +290,38 @@ def run(ctx) -> None:
             weak = True
     if cfg.icp_baseline or (weak and gps_sim is not None):
         with rep.phase("icp_baseline"):
+            coarse = gps_sim
+            if coarse is None:
+                # Without GPS the coarse start is the registration's best-supported single transform.
+                k = int(np.argmax(b.mass))
+                coarse = b.chosen[int(b.anchor_segments[k])].to_sim3(float(np.median(b.vfit.offset))).compose(
+                    lf.sim3())
             rng = np.random.default_rng(0)
             sub = rng.choice(len(xyz), min(len(xyz), 30000), replace=False)
             sat_n = fusion.dsm_normals(inp.satellite.xyz, inp.dsm, inp.transform)
+            r_icp = icp.point_to_plane(coarse.apply(xyz[sub]), inp.satellite.xyz, sat_n,
+                                       max_distance_m=cfg.icp_max_distance_m, iterations=cfg.icp_iterations)
+            S_icp = r_icp.transform.compose(coarse)
             if cfg.icp_baseline:
-                coarse = gps_sim
-                if coarse is None:
-                    # Without GPS the coarse start is the registration's best-supported single transform.
-                    k = int(np.argmax(b.mass))
-                    coarse = b.chosen[int(b.anchor_segments[k])].to_sim3(float(np.median(b.vfit.offset))).compose(
-                        lf.sim3())
-                r_icp = icp.point_to_plane(coarse.apply(xyz[sub]), inp.satellite.xyz, sat_n,
-                                           max_distance_m=cfg.icp_max_distance_m, iterations=cfg.icp_iterations)
-                icp_poses = [_wc_under(p, r_icp.transform.compose(coarse)) for p in inp.poses_wc]
-                rep.counts["icp_inliers"] = r_icp.inliers
-                rep.extra["icp"] = {"rmse_m": r_icp.rmse_m, "iterations": r_icp.iterations,
-                                    "coarse_start": "gps" if gps_sim is not None else "best segment"}
-            if weak and gps_sim is not None:
-                # the fallback keeps the GPS track's plan position and heading: the DSM's
-                # fattened building edges pull a full ICP sideways (icp.py)
-                r_h = icp.point_to_plane(gps_sim.apply(xyz[sub]), inp.satellite.xyz, sat_n, free="height",
-                                         max_distance_m=cfg.icp_max_distance_m, iterations=cfg.icp_iterations)
-                S_fallback = r_h.transform.compose(gps_sim)
-                rep.extra["icp_height"] = {"rmse_m": r_h.rmse_m, "iterations": r_h.iterations,
-                                           "inliers": r_h.inliers}
+                icp_poses = [_wc_under(p, S_icp) for p in inp.poses_wc]
+            rep.counts["icp_inliers"] = r_icp.inliers
+            rep.extra["icp"] = {"rmse_m": r_icp.rmse_m, "iterations": r_icp.iterations,
+                                "coarse_start": "gps" if gps_sim is not None else "best segment"}
 
     rep.counts["method"] = "building boundaries"
     if b is None:
-        frame_sim3 = [S_fallback] * len(inp.poses_wc)
-        rep.counts["method"] = "gps + icp height (no building-boundary match)"
+        frame_sim3 = [S_icp] * len(inp.poses_wc)
+        rep.counts["method"] = "gps + icp (no building-boundary match)"
     elif weak:
         if gps_sim is not None:
             # Two walls leave the boundary match free to slide onto a neighbouring
-            # building (the small city: 13 m off); the GPS start with ICP height on the
+            # building (the small city: 13 m off); the GPS start refined by ICP on the
             # whole cloud is then the better-supported answer.
             log.warning("registration: %d façade segment(s) matched (need %d, and agreement with the GPS "
-                        "track): using the GPS track with height and tilt from point-to-plane ICP instead of "
-                        "the building boundaries", len(matched), cfg.min_matched_segments)
-            frame_sim3 = [S_fallback] * len(frame_sim3)
-            rep.counts["method"] = "gps + icp height (too little façade evidence)"
+                        "track): using the GPS track refined by point-to-plane ICP instead of the building "
+                        "boundaries", len(matched), cfg.min_matched_segments)
+            frame_sim3 = [S_icp] * len(frame_sim3)
+            rep.counts["method"] = "gps + icp (too little façade evidence)"
         else:
             log.warning("registration: only %d façade segment(s) matched (need %d) and no GPS: the result "
                         "rests on too little evidence, check it", len(matched), cfg.min_matched_segments)
@@ -407,4 +400,4 @@ def run(ctx) -> None:
                 np.savez_compressed(f, point_segment=seg.point_segment.astype(np.int32))
         write_json(ws.registration("transforms.json"), export.transforms_document(
             lf, seg, boundaries, b, "gps" if gps_sim is not None else "camera_height", cfg.blend_sigma_m,
-            rep.counts["method"], S_fallback if rep.counts["method"].startswith("gps + icp") else None))
+            rep.counts["method"], S_icp if rep.counts["method"].startswith("gps + icp") else None))
