@@ -246,12 +246,12 @@ def _mesh_on_truth_grid(ws: Workspace, truth) -> np.ndarray | None:
 
 def highest_per_cell(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray:
     """Rasterise a cloud (map coordinates) to its highest point per cell: a first-return DSM."""
-    inv = ~transform
-    col, row = inv @ (xyz[:, 0], xyz[:, 1])
-    col, row = np.floor(col).astype(np.int64), np.floor(row).astype(np.int64)
-    ok = (col >= 0) & (row >= 0) & (col < shape[1]) & (row < shape[0])
+    from crossview.io.raster import cell_index
+
+    cell = cell_index(xyz, transform, shape)
+    ok = cell >= 0
     out = np.full(shape[0] * shape[1], -np.inf)
-    np.maximum.at(out, row[ok] * shape[1] + col[ok], xyz[ok, 2])
+    np.maximum.at(out, cell[ok], xyz[ok, 2])
     out[~np.isfinite(out)] = np.nan
     return out.reshape(shape)
 

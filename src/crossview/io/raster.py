@@ -140,6 +140,16 @@ def grid_for_bounds(xmin: float, ymin: float, xmax: float, ymax: float, gsd: flo
 
 
 # -- writing ---------------------------------------------------------------------------
+def cell_index(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray:
+    """Flat index (row * W + col) of the grid cell under each map point (x, y in the
+    first two columns), -1 off the grid."""
+    inv = ~transform
+    col = np.floor(inv.a * xyz[:, 0] + inv.b * xyz[:, 1] + inv.c).astype(np.int64)
+    row = np.floor(inv.d * xyz[:, 0] + inv.e * xyz[:, 1] + inv.f).astype(np.int64)
+    ok = (col >= 0) & (row >= 0) & (col < shape[1]) & (row < shape[0])
+    return np.where(ok, row * shape[1] + col, -1)
+
+
 def _gtiff_profile(raster: Raster, data: np.ndarray) -> dict:
     rows, cols = raster.shape
     return dict(driver="GTiff", width=cols, height=rows, count=data.shape[0], dtype=data.dtype,

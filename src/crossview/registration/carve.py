@@ -19,16 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from crossview.io.raster import cell_index
+
 CHUNK_SAMPLES = 2_000_000
-
-
-def cell_index(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray:
-    """Flat index (row * W + col) of the grid cell under each point, -1 off the grid."""
-    inv = ~transform
-    col = np.floor(inv.a * xyz[:, 0] + inv.b * xyz[:, 1] + inv.c).astype(np.int64)
-    row = np.floor(inv.d * xyz[:, 0] + inv.e * xyz[:, 1] + inv.f).astype(np.int64)
-    ok = (col >= 0) & (row >= 0) & (col < shape[1]) & (row < shape[0])
-    return np.where(ok, row * shape[1] + col, -1)
 
 
 @dataclass(frozen=True)

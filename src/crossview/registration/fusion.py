@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from crossview.io.pointcloud import SOURCE_GROUND, SOURCE_SATELLITE, PointCloud, Visibility
-from crossview.registration.carve import cell_index
+from crossview.io.raster import cell_index
 
 
 def _voxel_keys(xyz: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
@@ -46,9 +46,9 @@ def dsm_normals(xyz: np.ndarray, dsm: np.ndarray, transform) -> np.ndarray:
 
 def fuse(satellite: PointCloud, ground: PointCloud, cell_m: float, carving=None) -> tuple[PointCloud, int, dict]:
     """Satellite points outside the ground's voxels, then every ground point; sources
-    labelled, satellite points with no cameras. With a `carve.Carving`, a satellite point above its cell's free-space ceiling is dropped
-    when ground points lie in that cell below the ceiling (they are the surface
-    there), else lowered to the ceiling. Returns the cloud, how many satellite points
+    labelled, satellite points with no cameras. With a `carve.Carving`, a satellite
+    point above its cell's free-space ceiling is dropped when ground points lie in that
+    cell below the ceiling (they are the surface there), else lowered to the ceiling. Returns the cloud, how many satellite points
     the voxels replaced, and the carving counts."""
     drop = overlap_mask(satellite.xyz, ground.xyz, cell_m)
     sat = satellite.subset(~drop)

@@ -223,7 +223,7 @@ def cross_check(disp: np.ndarray, disp_right: np.ndarray, max_diff: float) -> No
     aggregation, so an occluded band the left matching filled with the roof's
     disparity rarely comes back (measured on the medium city's best pair: 61 % of the
     points over 3 m too high removed, 9 % of those within 1 m)."""
-    H, W = disp.shape
+    W = disp.shape[1]
     yy, xx = np.nonzero(np.isfinite(disp))
     xr = np.rint(xx + disp[yy, xx]).astype(np.int64)
     inside = (xr >= 0) & (xr < W)
