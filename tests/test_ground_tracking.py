@@ -268,3 +268,23 @@ def test_flow_extension_makes_tracks_longer(corridor):
         return float(np.mean([len(sm.obs[p]) for p in range(sm.n) if sm.alive[p]]))
 
     assert mean_track(True) > 1.2 * mean_track(False)
+
+
+def test_top_k_neighbours_survive_one_that_cannot_see(corridor):
+    """A neighbour that does not see the pixel (here: a blank frame) must not veto
+    it: the mean of the two best neighbours keeps the depth, the plain mean loses it."""
+    from crossview.ground import dense
+
+    imgs, poses = corridor
+    Kn, m1, m2 = dense.undistorter(K_SCENE, 960, 2)
+    g = [cv2.cvtColor(cv2.remap(im, m1, m2, cv2.INTER_LINEAR), cv2.COLOR_BGR2GRAY) for im in imgs[:9]]
+    blank = np.full_like(g[0], 128)
+    task = {"K": Kn, "image": g[4], "pose": poses[4], "depth_range": (1.0, 80.0), "planes": 64,
+            "nb_images": [g[2], g[6], blank], "nb_poses": [poses[2], poses[6], poses[3]]}
+    top2 = dense.depth_map({**task, "top_k": 2})
+    mean = dense.depth_map({**task, "top_k": 3})
+    assert np.isfinite(top2["depth"]).mean() > 0.3
+    assert np.isfinite(top2["depth"]).mean() > 2 * np.isfinite(mean["depth"]).mean()
+    X, _, _ = dense._backproject(Kn, top2["depth"], poses[4], stride=2)
+    d = np.min(np.abs(np.stack([X[:, 0] + 4, X[:, 0] - 4, X[:, 1] - 1.6, X[:, 1] + 4, X[:, 2] - 80], 1)), axis=1)
+    assert np.median(d) < 0.08

@@ -96,3 +96,22 @@ def test_vertical_prior_breaks_the_street_ambiguity():
     n = np.vstack([np.tile([0, 0, 1.0], (5000, 1)), np.tile([0, 1.0, 0], (5000, 1))]) + rng.normal(0, 0.02, (10000, 3))
     v = gb.vertical_direction(n, 15, prior=np.array([0.1, 0, 1.0]))
     assert abs(v[2]) > np.cos(np.radians(1))
+
+
+def test_dsm_holes_on_a_slope_do_not_raise_false_buildings():
+    """Occlusion holes all along the streets of a hillside: filled with a city-wide
+    low value they put a pit in every disk, the opening sinks to that value and the
+    whole upper slope reads as a building; filled with the local minimum of the
+    valid cells, it stays terrain."""
+    rows, cols = np.mgrid[0:200, 0:400]
+    rng = np.random.default_rng(2)
+    dsm = 100 + 0.04 * cols * GSD + rng.normal(0, 0.2, (200, 400))    # 8 m of climb over 200 m
+    holes = np.zeros((200, 400), bool)
+    for r, c in zip(rng.integers(0, 198, 1500), rng.integers(0, 398, 1500)):
+        holes[r:r + 3, c:c + 3] = True                                  # about a fifth of the cells
+    dsm[holes] = np.nan
+    tf = Affine(GSD, 0, X0, 0, -GSD, Y0)
+    o = ob.extract_overview_buildings(dsm, tf, tophat_size_m=60, min_height_m=2.5, min_area_m2=40)
+    assert o.count == 0
+    th = ob.white_tophat(dsm, GSD, 60)
+    assert np.percentile(th[np.isfinite(dsm)], 99) < 2.5

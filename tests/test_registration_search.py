@@ -146,3 +146,25 @@ def test_smoothness_follows_eq3_eq4():
     assert v[0] == 0.0                                   # same label
     assert v[1] == 2 * h                                 # similar: p1 = 2h
     assert np.isclose(v[2], 30 / 10 * h)                 # p2 = (dtheta/theta_th + dt/t_th) h
+
+
+def test_side_check_rejects_the_wall_across_the_street():
+    """A wall seen from the street fits the parallel wall across it just as well in
+    the distance map; only the side its cameras are on tells them apart."""
+    from crossview.registration.overview_buildings import segments_from_mask
+
+    tf = Affine(GSD, 0, X0, 0, -GSD, Y0)
+    mask = _rect_mask([(20, 20, 80, 45), (20, 57, 80, 90)])   # a 12 m street between y = 45 and 57
+    o = segments_from_mask(mask, tf)
+    dm = ls.distance_map(o.boundary, tf)
+    xs = np.arange(X0 + 30, X0 + 70, 0.5)
+    wall = np.c_[xs, np.full(len(xs), Y0 - 45.0)]            # south wall of the northern block
+    cams = np.c_[xs[::8], np.full(len(xs[::8]), Y0 - 51.0)]   # seen from mid-street
+    sides = ls.street_sides([wall], [cams])
+    assert sides[0] @ np.array([0.0, -1.0]) > 0.99            # pointing to the street (south)
+    c = wall.mean(0)
+    hyp = ls.Hypotheses(np.array([0, 0]), np.array([0, 0]), np.zeros(2), np.array([c, c + [0.0, -12.0]]),
+                        np.array([c, c]), np.zeros(2), np.zeros(2))
+    assert np.abs(dm.lookup(hyp.transform(1)(wall))).max() < 0.6   # the wrong one fits the boundary too
+    agree = ls.side_agreement(hyp, [wall], sides, o.labels > 0, tf, offset_m=2.0)
+    assert agree[0] > 0.9 and agree[1] < 0.1

@@ -91,7 +91,9 @@ def test_register_refuses_a_degenerate_ground_cloud(small_ws, tmp_path):
 
 def test_too_few_segments_with_gps_fall_back_to_gps_and_icp(small_ws, tmp_path):
     """Below `min_matched_segments` the boundary match is not trusted: with a GPS
-    track the cameras are the GPS start refined by ICP, said in the report."""
+    track the cameras are the GPS start refined by ICP, said in the report, then
+    each stretch of the path lifted onto the DSM's terrain (the ICP baseline beside
+    it keeps the one rigid transform)."""
     from crossview.io.trajectory import read_tum
 
     ws = _with_config(small_ws, tmp_path / "ws", min_matched_segments=10_000)
@@ -100,7 +102,11 @@ def test_too_few_segments_with_gps_fall_back_to_gps_and_icp(small_ws, tmp_path):
     assert rep.counts["method"].startswith("gps + icp")
     _, ours = read_tum(ws.registration("trajectory_utm.tum"))
     _, icp = read_tum(ws.registration("trajectory_utm_icp.tum"))
-    assert np.allclose([p.t for p in ours], [p.t for p in icp])
+    ours, icp = np.array([p.t for p in ours]), np.array([p.t for p in icp])
+    assert np.allclose(ours[:, :2], icp[:, :2])
+    assert rep.counts["vertical_reference"] in ("terrain cells", "interpolated terrain")
+    dz = ours[:, 2] - icp[:, 2]
+    assert np.abs(dz).max() < 1.0 and np.ptp(dz) > 0       # per camera, and small
     from crossview.evaluation.stage import evaluate_registration
 
     assert evaluate_registration(ws)["rmse_m"] < 5.0
@@ -133,7 +139,9 @@ def test_no_facades_with_gps_fall_back_to_gps_and_icp(small_ws, tmp_path):
     _, ground = read_tum(ws.ground("trajectory.tum"))
     _, utm = read_tum(ws.registration("trajectory_utm.tum"))
     S = Sim3.from_dict(doc["applied_sim3"])
-    assert np.allclose(S.apply(np.array([p.t for p in ground])), [p.t for p in utm], atol=1e-6)
+    dz = np.array(doc["applied_vertical_offsets_m"])
+    assert np.allclose(S.apply(np.array([p.t for p in ground])) + np.c_[0 * dz, 0 * dz, dz], [p.t for p in utm],
+                       atol=1e-3)
     from crossview.evaluation.stage import evaluate_registration
 
     assert evaluate_registration(ws)["rmse_m"] < 5.0

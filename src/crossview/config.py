@@ -111,6 +111,8 @@ class DenseGroundConfig(_Section):
     min_depth_image_px: int = Field(480, ge=64, description="long side of the depth maps when downscale is unset")
     keyframe_step: int = Field(2, ge=1, description="a depth map for every n-th keyframe")
     planes: int = Field(48, ge=8, le=512, description="plane-sweep depth hypotheses")
+    top_k: int = Field(2, ge=1, le=20, description="a pixel's matching score: the mean over its k best "
+                       "neighbours (occlusion and leaving the view do not veto it)")
 
 
 class GroundConfig(_Section):
@@ -166,6 +168,10 @@ class RegistrationConfig(_Section):
     group_size: int = Field(10, ge=1, description="seed 3.3.2: c")
     radius_fraction: float = Field(0.1, gt=0, le=1, description="seed 3.3.2: 1/10 of the trajectory")
     max_mean_error_m: float = Field(2.0, gt=0, description="seed 3.3.2: 2 m")
+    side_offset_m: float = Field(2.0, gt=0, description="a hypothesis must put open ground this far in front "
+                                 "of a façade (toward its cameras) and building this far behind it")
+    side_min_agreement: float = Field(0.5, ge=0, le=1, description="share of a façade's samples that must pass "
+                                      "that test; 0 turns it off")
     min_matched_segments: int = Field(3, ge=1, description="fewer matched façade segments do not fix the "
                                       "registration: with GPS, the GPS track refined by ICP is used instead")
     gps_agreement_m: float = Field(8.0, gt=0, description="with gps.csv: a boundary result farther (RMS, "

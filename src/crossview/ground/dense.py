@@ -6,7 +6,10 @@ with its neighbouring keyframes warped through fronto-parallel planes (inverse
 depth sampled between the sparse points' depth percentiles), with a ZNCC cost on
 a small window, winner-take-all with a parabolic sub-plane refinement. Pixels
 with too little texture, a weak best score or a narrow triangulation angle are
-dropped. Geometric consistency: a depth survives when at least
+dropped. A pixel's score is the mean of its `top_k` best neighbours: moving
+forward, the near side of the street leaves the view of the keyframes ahead, and a
+plain mean over all neighbours dropped it (small city, true poses: twice the points,
+within 10 cm 38 -> 44 %). Geometric consistency: a depth survives when at least
 `consistency_views` neighbouring depth maps agree within `consistency_rel_depth`;
 its visibility is the keyframe and the agreeing neighbours (COLMAP image ids).
 Each keyframe is an executor task; consistency and fusion run in this process.
@@ -64,7 +67,10 @@ def depth_map(task: dict) -> dict:
     n_planes = task.get("planes", N_PLANES)
     inv = np.linspace(1 / zmin, 1 / zmax, n_planes)
     h, w = ref.shape
-    costs = np.full((n_planes, h, w), -1.0 if task.get("best_of") else 0.0, np.float32)
+    n_nb = len(task["nb_images"])
+    k = min(task.get("top_k", n_nb), n_nb)
+    # the k best scores per plane and pixel, in descending order (ZNCC >= -1)
+    top = np.full((k, n_planes, h, w), -1.0, np.float32)
     for nb_img, nb_pose in zip(task["nb_images"], task["nb_poses"]):
         nb = nb_img.astype(np.float32)
         rel = nb_pose.compose(pose.inverse())                  # nb_from_ref
@@ -79,9 +85,11 @@ def depth_map(task: dict) -> dict:
             cross = cv2.boxFilter(ref * warped, -1, (WIN, WIN)) - mu_r * mu_n
             z = cross / (sd_r * sd_n)
             z[~inside] = -1.0
-            costs[d] = np.maximum(costs[d], z) if task.get("best_of") else costs[d] + z
-    if not task.get("best_of"):
-        costs /= len(task["nb_images"])
+            for slot in top[:, d]:
+                hi = np.maximum(slot, z)
+                z = np.minimum(slot, z)
+                slot[:] = hi
+    costs = top.mean(0)
     best = np.argmax(costs, axis=0)
     score = np.take_along_axis(costs, best[None], 0)[0]
     # parabola through the neighbouring planes for a sub-plane inverse depth
@@ -149,7 +157,7 @@ def reconstruct(smap, K: Intrinsics, images: dict[int, np.ndarray], cfg, executo
             continue
         zr = (max(np.percentile(z, 2) * 0.7, 1e-3), np.percentile(z, 95) * 1.5)
         nbs[i] = cand
-        tasks.append({"K": Kn, "image": gray[i], "pose": pose, "depth_range": zr, "planes": cfg.planes,
+        tasks.append({"K": Kn, "image": gray[i], "pose": pose, "depth_range": zr, "planes": cfg.planes, "top_k": cfg.top_k,
                       "nb_images": [gray[j] for j in cand], "nb_poses": [smap.keyframes[j].pose for j in cand]})
     results = executor.map(depth_map, tasks, desc="dense depth", unit="keyframe")
     depth = {i: r["depth"] for i, r in zip(nbs, results)}

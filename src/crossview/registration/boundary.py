@@ -18,7 +18,7 @@ from crossview.geometry.transforms import Sim2, Sim3, umeyama_2d
 from crossview.registration import global_mrf
 from crossview.registration import local_search as ls
 from crossview.geometry.path_warp import PathWarp, consistent_anchors, fit_smooth_warp, nearest_arc
-from crossview.registration.vertical import interpolated_terrain, terrain_sampler, vertical_offsets
+from crossview.registration.vertical import fit_path_heights
 
 log = logging.getLogger("crossview.register")
 
@@ -181,6 +181,12 @@ def register(over, dm, dsm, transform, f: Facades, prior, cfg, rep) -> BoundaryR
         hyp, stats = ls.search(boundaries, seg.centroids, dm, over.bboxes, rotation_step_deg=cfg.rotation_step_deg,
                                group_size=cfg.group_size, radius_m=cfg.radius_fraction * path_s[-1],
                                max_mean_error_m=cfg.max_mean_error_m, prior=prior)
+        if cfg.side_min_agreement > 0 and len(hyp):
+            views = [cq[point_frame[seg.point_segment == i], :2] for i in range(seg.count)]
+            sides = ls.street_sides(boundaries, views)
+            agree = ls.side_agreement(hyp, boundaries, sides, over.labels > 0, transform, cfg.side_offset_m)
+            rep.counts["hypotheses_wrong_side"] = int((agree < cfg.side_min_agreement).sum())
+            hyp = hyp.subset(np.flatnonzero(agree >= cfg.side_min_agreement))
     rep.counts.update(hypotheses_evaluated=int(stats.evaluated), hypotheses_kept=int(len(hyp)),
                       hypotheses_per_second=round(stats.per_second, 1))
     searched = np.unique(hyp.segment)
@@ -258,17 +264,11 @@ def register(over, dm, dsm, transform, f: Facades, prior, cfg, rep) -> BoundaryR
         flat = [T.to_sim3(0.0) for T in frame_sim2]
         g_idx = np.flatnonzero(f.is_ground & (np.abs(f.hag) < 0.3))
         g_map, _ = apply_per_frame(q[g_idx], None, point_frame[g_idx], flat)
-        sampler = terrain_sampler(dsm, transform, over.tophat, cfg.terrain_max_tophat_m, over.labels)
-        reference = "terrain cells"
         try:
-            vfit = vertical_offsets(g_map, point_frame[g_idx], path_s, sampler, path_s, cfg.blend_sigma_m)
+            vfit, reference = fit_path_heights(g_map, point_frame[g_idx], path_s, dsm, transform, over.tophat,
+                                               over.labels, cfg.terrain_max_tophat_m, cfg.blend_sigma_m, log)
         except ValueError as e:
-            dtm = interpolated_terrain(sampler)
-            if dtm is None:
-                raise NoEvidence(str(e), "dsm") from None
-            log.warning("%s; heights from a DTM interpolated from the DSM's terrain cells instead", e)
-            vfit = vertical_offsets(g_map, point_frame[g_idx], path_s, dtm, path_s, cfg.blend_sigma_m)
-            reference = "interpolated terrain"
+            raise NoEvidence(str(e), "dsm") from None
         frame_sim3 = [T.to_sim3(float(dz)).compose(f.lf.sim3()) for T, dz in zip(frame_sim2, vfit.offset)]
     rep.counts["terrain_points"] = vfit.points_used
     return BoundaryResult(frame_sim3, chosen, errors, matched, m, anchor_s, mass, keep, vfit, reference, hyp,

@@ -74,11 +74,12 @@ def write_ground_geojson(path: Path, boundaries: list[np.ndarray], chosen: dict[
 
 
 def transforms_document(lf, seg, boundaries, b, scale_source: str, sigma_m: float, method: str,
-                        used: Sim3 | None) -> dict:
+                        used: Sim3 | None, used_dz: np.ndarray | None = None) -> dict:
     """Everything needed to redo the mapping: levelled frame, segments, hypotheses,
     the MRF's choice and the refined per-segment Sim2 with its vertical offset
     (`b`, a boundary.BoundaryResult, None when the boundaries gave nothing); `used`
-    is the single transform applied instead when the method fell back to GPS + ICP."""
+    is the single transform applied instead when the method fell back to GPS + ICP,
+    `used_dz` the per-camera height offsets added after it."""
     anchor_of = {} if b is None else {int(i): (float(s), bool(k))
                                       for i, s, k in zip(b.anchor_segments, b.anchor_s, b.keep)}
     node_of = {} if b is None else {int(i): n for n, i in enumerate(b.searched)}
@@ -108,10 +109,12 @@ def transforms_document(lf, seg, boundaries, b, scale_source: str, sigma_m: floa
     return {
         "method": method,
         "applied_sim3": None if used is None else used.to_dict(),
+        "applied_vertical_offsets_m": None if used_dz is None else [round(float(v), 4) for v in used_dz],
         "level_frame": {"origin": lf.origin.tolist(), "B": lf.B.tolist(), "scale": lf.scale,
                         "scale_source": scale_source, "sim3": lf.sim3().to_dict()},
         "convention": "map_xy = s R(theta) levelled_xy + t; map_z = s levelled_z + vertical_offset; "
-                      "levelled = level_frame.sim3(ground); with applied_sim3, map = applied_sim3(ground)",
+                      "levelled = level_frame.sim3(ground); with applied_sim3, map = applied_sim3(ground) "
+                      "+ (0, 0, applied_vertical_offsets_m[trajectory row])",
         "search": None if b is None else {"evaluated": b.stats.evaluated, "seconds": b.stats.seconds,
                                           "per_second": b.stats.per_second},
         "mrf": None if b is None else {"energy": b.mrf.energy, "h": b.mrf.h},

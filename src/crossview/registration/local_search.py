@@ -402,3 +402,47 @@ def refine_sim2(points: np.ndarray, T: Sim2, dm: DistanceMap, *, gate_m: float =
         if step < 1e-3:
             break
     return T
+
+
+def street_sides(boundaries: list[np.ndarray], viewpoints: list[np.ndarray]) -> np.ndarray:
+    """(S, 2) unit normal of each façade line pointing to where it was seen from.
+
+    A camera sees a wall from the street, so its building lies on the other side;
+    the distance map alone cannot tell a wall from the parallel one across the
+    street, 10 to 18 m away, which is inside a GPS search radius."""
+    out = np.zeros((len(boundaries), 2))
+    for i, (b, v) in enumerate(zip(boundaries, viewpoints)):
+        if len(b) < 2 or not len(v):
+            continue
+        c = b.mean(0)
+        _, _, vt = np.linalg.svd(b - c, full_matrices=False)
+        n = np.array([-vt[0, 1], vt[0, 0]])
+        side = float(np.mean((v - c) @ n))
+        out[i] = n if side >= 0 else -n
+    return out
+
+
+def side_agreement(hyp: Hypotheses, boundaries: list[np.ndarray], sides: np.ndarray, building: np.ndarray,
+                   transform, offset_m: float) -> np.ndarray:
+    """(H,) share of a hypothesis' boundary samples with open ground `offset_m` in
+    front (toward the cameras) and building `offset_m` behind, in the over-view mask."""
+    from crossview.io.raster import cell_index
+
+    flat = building.ravel()
+    out = np.ones(len(hyp))
+    for k in range(len(hyp)):
+        i = int(hyp.segment[k])
+        if not sides[i].any():
+            continue
+        T = hyp.transform(k)
+        p = T(boundaries[i])
+        n = T.R @ sides[i]
+        front = cell_index(p + offset_m * n, transform, building.shape)
+        back = cell_index(p - offset_m * n, transform, building.shape)
+        ok = (front >= 0) & (back >= 0)
+        if not ok.any():
+            continue
+        good = ~flat[front[ok]] & flat[back[ok]]
+        out[k] = float(good.mean())
+    return out
+

@@ -40,10 +40,21 @@ def white_tophat(dsm: np.ndarray, gsd: float, size_m: float) -> np.ndarray:
     ok = np.isfinite(z)
     if not ok.any():
         return np.zeros_like(z)
-    # Holes would read as pits that the opening spreads; fill them with a low value
-    # so they can only lower the local terrain estimate, never raise a false building.
-    filled = np.where(ok, z, np.float32(np.nanpercentile(z[ok], 2)))
-    opened = cv2.morphologyEx(filled, cv2.MORPH_OPEN, _disk(round(size_m / gsd)))
+    # Holes would read as pits that the opening spreads. Each is filled with the
+    # lowest valid height around it (within 3 m, else within the disk): that can
+    # only lower the local terrain estimate, never raise a false building. The
+    # city-wide 2nd percentile did the same on flat ground, but on a slope, with
+    # occlusion holes along every street, it sank the opening metres below the
+    # street and streets became "buildings" (medium city: 47 % of the camera
+    # positions).
+    disk = _disk(round(size_m / gsd))
+    masked = np.where(ok, z, np.float32(np.inf))
+    near = cv2.erode(masked, _disk(round(3.0 / gsd)))
+    wide = cv2.erode(masked, disk)
+    low = np.float32(np.nanpercentile(z[ok], 2))
+    fill = np.where(np.isfinite(near), near, np.where(np.isfinite(wide), wide, low))
+    filled = np.where(ok, z, fill).astype(np.float32)
+    opened = cv2.morphologyEx(filled, cv2.MORPH_OPEN, disk)
     out = filled - opened
     out[~ok] = 0.0
     return out

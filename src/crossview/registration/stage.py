@@ -26,6 +26,7 @@ from crossview.io.atomic import atomic_path, write_json
 from crossview.io.pointcloud import SOURCE_GROUND, PointCloud, read_las, write_las
 from crossview.registration import boundary, carve, export, fusion, icp, pose_refine
 from crossview.registration import ground_buildings as gb
+from crossview.registration import vertical
 from crossview.registration import local_search as ls
 from crossview.registration import overview_buildings as ob
 from crossview.registration.boundary import Facades
@@ -194,6 +195,26 @@ def _cw_under(p: SE3, S: Sim3) -> SE3:
 
 
 
+def _icp_with_heights(S_icp: Sim3, fac: Facades, xyz: np.ndarray, inp: Inputs, over, cfg, rep, log
+                      ) -> tuple[list[Sim3], np.ndarray]:
+    """Per trajectory row: the ICP transform, then the height offset of that stretch
+    of the path from its terrain points (returned too). One rigid transform cannot
+    follow the height drift a GPS-held trajectory keeps (the medium city: camera
+    height error RMS 0.94 -> 0.85 m)."""
+    n = len(fac.cq)
+    g_idx = np.flatnonzero(fac.is_ground & (np.abs(fac.hag) < 0.3))
+    try:
+        vfit, reference = vertical.fit_path_heights(
+            S_icp.apply(xyz[g_idx]), fac.point_frame[g_idx], fac.path_s, inp.dsm, inp.transform, over.tophat,
+            over.labels, cfg.terrain_max_tophat_m, cfg.blend_sigma_m, log)
+    except ValueError as e:
+        log.warning("registration: %s: heights from the ICP alone", e)
+        return [S_icp] * n, np.zeros(n)
+    rep.counts["vertical_reference"] = reference
+    rep.counts["terrain_points"] = vfit.points_used
+    return [Sim3(np.eye(3), np.array([0.0, 0.0, float(dz)])).compose(S_icp) for dz in vfit.offset], vfit.offset
+
+
 def _facades(inp: Inputs, gps_sim: Sim3 | None, cfg, rep, log, path) -> Facades:
     """The ground cloud levelled and metric, its façade segments, and each point's first camera."""
     xyz = inp.ground.xyz
@@ -279,7 +300,7 @@ def run(ctx) -> None:
     frame_sim3 = b.frame_sim3 if b is not None else None
     matched = b.matched if b is not None else []
 
-    icp_poses, S_icp = None, None
+    icp_poses, S_icp, icp_dz = None, None, None
     weak = b is None or len(matched) < cfg.min_matched_segments
     gps_gap = None if b is None else _gps_disagreement(inp, centres, frame_sim3)
     if gps_gap is not None:
@@ -310,7 +331,7 @@ def run(ctx) -> None:
 
     rep.counts["method"] = "building boundaries"
     if b is None:
-        frame_sim3 = [S_icp] * len(inp.poses_wc)
+        frame_sim3, icp_dz = _icp_with_heights(S_icp, fac, xyz, inp, over, cfg, rep, log)
         rep.counts["method"] = "gps + icp (no building-boundary match)"
     elif weak:
         if gps_sim is not None:
@@ -320,7 +341,7 @@ def run(ctx) -> None:
             log.warning("registration: %d façade segment(s) matched (need %d, and agreement with the GPS "
                         "track): using the GPS track refined by point-to-plane ICP instead of the building "
                         "boundaries", len(matched), cfg.min_matched_segments)
-            frame_sim3 = [S_icp] * len(frame_sim3)
+            frame_sim3, icp_dz = _icp_with_heights(S_icp, fac, xyz, inp, over, cfg, rep, log)
             rep.counts["method"] = "gps + icp (too little façade evidence)"
         else:
             log.warning("registration: only %d façade segment(s) matched (need %d) and no GPS: the result "
@@ -400,4 +421,4 @@ def run(ctx) -> None:
                 np.savez_compressed(f, point_segment=seg.point_segment.astype(np.int32))
         write_json(ws.registration("transforms.json"), export.transforms_document(
             lf, seg, boundaries, b, "gps" if gps_sim is not None else "camera_height", cfg.blend_sigma_m,
-            rep.counts["method"], S_icp if rep.counts["method"].startswith("gps + icp") else None))
+            rep.counts["method"], S_icp if rep.counts["method"].startswith("gps + icp") else None, icp_dz))

@@ -122,3 +122,23 @@ def vertical_offsets(ground_xyz: np.ndarray, point_camera: np.ndarray, camera_s:
     keep = np.abs(resid) <= max(4.0 * mad, 0.5)
     return VerticalFit(smooth_along(query_s, s[keep], med[keep], mass[keep], sigma_m), s[keep], med[keep],
                        int(mass[keep].sum()))
+
+
+def fit_path_heights(ground_map: np.ndarray, point_camera: np.ndarray, camera_s: np.ndarray, dsm: np.ndarray,
+                     transform, tophat: np.ndarray, buildings: np.ndarray, max_tophat_m: float,
+                     sigma_m: float, log=None) -> tuple[VerticalFit, str]:
+    """Per-camera height offsets from the terrain points of a ground cloud placed in
+    map xy: against the DSM's terrain cells, else against a DTM interpolated from
+    them (streets that are holes of the DSM). Returns the fit and which reference
+    it used; raises ValueError when the DSM has no terrain at all."""
+    sampler = terrain_sampler(dsm, transform, tophat, max_tophat_m, buildings)
+    try:
+        return vertical_offsets(ground_map, point_camera, camera_s, sampler, camera_s, sigma_m), "terrain cells"
+    except ValueError as e:
+        dtm = interpolated_terrain(sampler)
+        if dtm is None:
+            raise
+        if log is not None:
+            log.warning("%s; heights from a DTM interpolated from the DSM's terrain cells instead", e)
+        return vertical_offsets(ground_map, point_camera, camera_s, dtm, camera_s, sigma_m), "interpolated terrain"
+
