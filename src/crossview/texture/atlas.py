@@ -158,16 +158,23 @@ def crop(image: np.ndarray, origin: tuple[int, int], size: tuple[int, int]) -> n
     return image[rows[:, None], cols[None, :]]
 
 
-def cut_charts(at: Atlas, label: int, image: np.ndarray, raw: np.ndarray, raw_project, vertices: np.ndarray,
-               faces: np.ndarray) -> None:
-    """Write the charts of view `label` into the pages: the crop of the undistorted
-    `image`, and each inside texel sampled from the recorded frame `raw` at
-    `raw_project(X)` (pixels) of its 3D point."""
+def patches_by_label(at: Atlas) -> dict[int, list[Patch]]:
+    """The patches of each view: cutting view by view must not scan every patch of
+    the atlas per view (the medium city: 656 views x 129k patches)."""
+    out: dict[int, list[Patch]] = {}
+    for p in at.patches:
+        out.setdefault(p.label, []).append(p)
+    return out
+
+
+def cut_charts(at: Atlas, patches: list[Patch], image: np.ndarray, raw: np.ndarray, raw_project,
+               vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Write the charts `patches` (of one view) into the pages: the crop of the
+    undistorted `image`, and each inside texel sampled from the recorded frame `raw`
+    at `raw_project(X)` (pixels) of its 3D point."""
     import cv2
 
-    for p in at.patches:
-        if p.label != label:
-            continue
+    for p in patches:
         c = crop(image, p.origin, p.size)
         h, w = p.chart_shape
         if p.scale < 1.0:

@@ -122,37 +122,75 @@ def read_obj(path: str | Path) -> TexturedModel:
 
 
 def write_glb(path: Path, model: TexturedModel, extras: dict) -> Path:
-    """One primitive per page with its PNG as base colour; `extras` into asset.extras."""
+    """One primitive per page with its PNG as base colour; `extras` into asset.extras.
+
+    trimesh re-encodes every texture with PIL's default deflate level, most of a
+    minute for the medium city's eight 4096 px pages, on top of the OBJ's own PNGs;
+    so it gets a 1 x 1 placeholder per page, coloured with the page number, and the
+    pages' fast PNGs replace the placeholders in the written GLB."""
     import trimesh
     from PIL import Image
 
     scene = trimesh.Scene()
+    pngs = {}
     for k, img in enumerate(model.pages):
         sel = np.flatnonzero(model.face_page == k)
         if not sel.size:
             continue
         used, inv = np.unique(model.faces[sel], return_inverse=True)
-        mat = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(img), metallicFactor=0.0,
+        tag = Image.new("RGB", (1, 1), (k % 256, k // 256, 0))
+        tag.format = "PNG"
+        mat = trimesh.visual.material.PBRMaterial(baseColorTexture=tag, metallicFactor=0.0,
                                                   roughnessFactor=1.0, doubleSided=True)
         vis = trimesh.visual.TextureVisuals(uv=model.uv[used], material=mat)
         tm = trimesh.Trimesh(model.vertices[used], inv.reshape(-1, 3), visual=vis, process=False)
         scene.add_geometry(tm, node_name=f"page_{k:02d}", geom_name=f"page_{k:02d}")
+        pngs[k] = _png(img)
     data = scene.export(file_type="glb")
-    write_bytes(path, _with_asset_extras(data, extras))
+    write_bytes(path, _rewrite_glb(data, extras, pngs))
     return path
 
 
-def _with_asset_extras(glb: bytes, extras: dict) -> bytes:
-    """Rewrite a GLB's JSON chunk with asset.extras set (the binary chunk is untouched)."""
+def _rewrite_glb(glb: bytes, extras: dict, pngs: dict[int, bytes]) -> bytes:
+    """The GLB with asset.extras set and each placeholder image (a 1 x 1 PNG whose
+    red + 256 green is the page number) replaced by that page's PNG."""
+    import io
+
+    from PIL import Image
+
     magic, version, _ = struct.unpack_from("<4sII", glb, 0)
     jlen, jtype = struct.unpack_from("<I4s", glb, 12)
     if magic != b"glTF" or jtype != b"JSON":
         raise ValueError("not a GLB")
     doc = json.loads(glb[20:20 + jlen])
     doc.setdefault("asset", {})["extras"] = extras
+    rest = glb[20 + jlen:]
+    if len(rest) >= 8:
+        blen, btype = struct.unpack_from("<I4s", rest, 0)
+        binary = rest[8:8 + blen]
+        views = doc.get("bufferViews", [])
+        swap = {}
+        for im in doc.get("images", []):
+            v = views[im["bufferView"]]
+            raw = binary[v.get("byteOffset", 0):v.get("byteOffset", 0) + v["byteLength"]]
+            px = Image.open(io.BytesIO(raw)).convert("RGB")
+            if px.size == (1, 1):
+                r, g, _ = px.getpixel((0, 0))
+                if r + 256 * g in pngs:
+                    swap[im["bufferView"]] = pngs[r + 256 * g]
+        parts, offset = [], 0
+        for i, v in enumerate(views):
+            chunk = swap.get(i, binary[v.get("byteOffset", 0):v.get("byteOffset", 0) + v["byteLength"]])
+            v["byteOffset"], v["byteLength"] = offset, len(chunk)
+            chunk += b"\0" * (-len(chunk) % 4)
+            parts.append(chunk)
+            offset += len(chunk)
+        binary = b"".join(parts)
+        if doc.get("buffers"):
+            doc["buffers"][0]["byteLength"] = len(binary)
+        rest = struct.pack("<I4s", len(binary), btype) + binary
     js = json.dumps(doc, separators=(",", ":")).encode()
     js += b" " * (-len(js) % 4)
-    rest = glb[20 + jlen:]
     head = struct.pack("<4sII", b"glTF", version, 12 + 8 + len(js) + len(rest))
     return head + struct.pack("<I4s", len(js), b"JSON") + js + rest
 

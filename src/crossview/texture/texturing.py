@@ -125,9 +125,13 @@ def build_texture(vertices: np.ndarray, faces: np.ndarray, sel: Selection, views
     used = sorted({pt.label for pt in patches if pt.label != UNLABELLED})
     blender = Blender(at, faces, vertices, patch_of, sel.blend) if sel.blend is not None and len(sel.blend) else None
     extra = blender.views() - set(used) if blender else set()
+    of_label = atlas.patches_by_label(at)
     for lab, img, raw, raw_project in images(sorted(set(used) | extra)):
-        if lab in used:
-            atlas.cut_charts(at, lab, img, raw, raw_project, vertices, faces)
+        # sampled once per patch: a strided frame (BGR -> RGB view) would be copied
+        # by every lookup (the medium city: 65 s of copies)
+        raw = np.ascontiguousarray(raw)
+        if lab in of_label:
+            atlas.cut_charts(at, of_label[lab], img, raw, raw_project, vertices, faces)
         if blender:
             blender.add_selected(lab)
             blender.add(lab, raw, raw_project)
