@@ -30,11 +30,13 @@ class RefineResult:
     observations: int
 
 
-
-
 def refine(sparse: Path, image_transforms: dict[int, Sim3], sigma_m: float,
-           max_iterations: int = 50) -> RefineResult:
-    """image_transforms: per COLMAP image id, the Sim3 taking the ground frame to UTM."""
+           max_iterations: int = 15) -> RefineResult:
+    """image_transforms: per COLMAP image id, the Sim3 taking the ground frame to UTM.
+
+    15 iterations: on the medium city's real chain they reach the cost 50 reach
+    (9.37e5, both stopping on the iteration limit) with the same cameras, in 28 s
+    instead of 70-80."""
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(sparse))
