@@ -157,8 +157,9 @@ def reconstruct(smap, K: Intrinsics, images: dict[int, np.ndarray], cfg, executo
             continue
         zr = (max(np.percentile(z, 2) * 0.7, 1e-3), np.percentile(z, 95) * 1.5)
         nbs[i] = cand
-        tasks.append({"K": Kn, "image": gray[i], "pose": pose, "depth_range": zr, "planes": cfg.planes, "top_k": cfg.top_k,
-                      "nb_images": [gray[j] for j in cand], "nb_poses": [smap.keyframes[j].pose for j in cand]})
+        tasks.append({"K": Kn, "image": gray[i], "pose": pose, "depth_range": zr, "planes": cfg.planes,
+                      "top_k": cfg.top_k, "nb_images": [gray[j] for j in cand],
+                      "nb_poses": [smap.keyframes[j].pose for j in cand]})
     results = executor.map(depth_map, tasks, desc="dense depth", unit="keyframe")
     depth = {i: r["depth"] for i, r in zip(nbs, results)}
     times = [r["time_s"] for r in results]
