@@ -147,7 +147,7 @@ def test_glb_loads_in_trimesh_with_the_offset(textured):
     geoms = list(scene_.geometry.values())
     assert sum(len(g.faces) for g in geoms) == rep.counts["faces_after_split"]
     assert all(g.visual.uv is not None for g in geoms)
-    # the pages themselves, not the writer's 1 x 1 placeholders
+    # the pages themselves, not the writer's 1 x 1 stand-ins
     import cv2
 
     pages = {cv2.imread(str(p)).shape[:2] for p in (ws.stage_dir("texture") / "textures").glob("page_*.png")}

@@ -48,8 +48,9 @@ def fuse(satellite: PointCloud, ground: PointCloud, cell_m: float, carving=None)
     """Satellite points outside the ground's voxels, then every ground point; sources
     labelled, satellite points with no cameras. With a `carve.Carving`, a satellite
     point above its cell's free-space ceiling is dropped when ground points lie in that
-    cell below the ceiling (they are the surface there), else lowered to the ceiling. Returns the cloud, how many satellite points
-    the voxels replaced, and the carving counts."""
+    cell below the ceiling (they are the surface there), else lowered to the ceiling.
+    Returns the cloud, how many satellite points the voxels replaced, and the carving
+    counts."""
     drop = overlap_mask(satellite.xyz, ground.xyz, cell_m)
     sat = satellite.subset(~drop)
     stats = {"satellite_points_lowered": 0, "satellite_points_carved_out": 0}

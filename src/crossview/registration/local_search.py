@@ -26,6 +26,7 @@ import numba
 import numpy as np
 
 from crossview.geometry.transforms import Sim2
+from crossview.io.raster import cell_index
 
 
 @dataclass(frozen=True)
@@ -426,8 +427,6 @@ def side_agreement(hyp: Hypotheses, boundaries: list[np.ndarray], sides: np.ndar
                    transform, offset_m: float) -> np.ndarray:
     """(H,) share of a hypothesis' boundary samples with open ground `offset_m` in
     front (toward the cameras) and building `offset_m` behind, in the over-view mask."""
-    from crossview.io.raster import cell_index
-
     flat = building.ravel()
     out = np.ones(len(hyp))
     for k in range(len(hyp)):
@@ -445,4 +444,3 @@ def side_agreement(hyp: Hypotheses, boundaries: list[np.ndarray], sides: np.ndar
         good = ~flat[front[ok]] & flat[back[ok]]
         out[k] = float(good.mean())
     return out
-

@@ -194,7 +194,6 @@ def _cw_under(p: SE3, S: Sim3) -> SE3:
     return SE3(R, -R @ C)
 
 
-
 def _icp_with_heights(S_icp: Sim3, fac: Facades, xyz: np.ndarray, inp: Inputs, over, cfg, rep, log
                       ) -> tuple[list[Sim3], np.ndarray]:
     """Per trajectory row: the ICP transform, then the height offset of that stretch

@@ -141,4 +141,3 @@ def fit_path_heights(ground_map: np.ndarray, point_camera: np.ndarray, camera_s:
         if log is not None:
             log.warning("%s; heights from a DTM interpolated from the DSM's terrain cells instead", e)
         return vertical_offsets(ground_map, point_camera, camera_s, dtm, camera_s, sigma_m), "interpolated terrain"
-

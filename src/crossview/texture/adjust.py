@@ -15,8 +15,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import weakref
-
 import numpy as np
 
 from crossview.texture.atlas import Atlas
@@ -50,26 +48,9 @@ def seam_samples(pairs: np.ndarray, edge_verts: np.ndarray, patch_of: np.ndarray
     return SeamSamples(xyz, pp, near)
 
 
-_TABLES: "weakref.WeakKeyDictionary[Atlas, tuple]" = weakref.WeakKeyDictionary()
-
-
-def _patch_table(at: Atlas) -> tuple:
-    """Per patch (label, origin, scale, atlas offset, page) as arrays, built once per
-    packed atlas: the seam measures and adjustments call page_positions a dozen times,
-    and each rebuilt them from 129k patch objects (medium city: 16 s)."""
-    t = _TABLES.get(at)
-    if t is None:
-        P = at.patches
-        t = (np.array([p.label for p in P]), np.array([p.origin for p in P], np.float64).reshape(-1, 2),
-             np.array([p.scale for p in P], np.float64), np.array([p.at for p in P], np.float64).reshape(-1, 2),
-             np.array([p.page for p in P]))
-        _TABLES[at] = t
-    return t
-
-
 def page_positions(at: Atlas, views: list, which: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(page, page pixel (m, 2)) of each point in the chart of patch `which[i]`."""
-    labels, origins, scales, offsets, pages = _patch_table(at)
+    labels, origins, scales, offsets, pages = at.patch_table
     label, origin, scale, offset, page = labels[which], origins[which], scales[which], offsets[which], pages[which]
     px = np.zeros((len(xyz), 2))
     for lab in np.unique(label):

@@ -17,6 +17,7 @@ image); the padding around the faces is the plain crop of the undistorted view.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -64,6 +65,16 @@ class Atlas:
     pages: list[np.ndarray]              # (H, W, 3) uint8 RGB
     shelves: list[tuple[int, int, int]]  # (page, first row, end row)
     page_size: int
+
+    @cached_property
+    def patch_table(self) -> tuple[np.ndarray, ...]:
+        """Per patch (label, origin, scale, atlas offset, page) as arrays: seam
+        sampling looks them up a dozen times, and rebuilding them from 129k patch
+        objects each time cost the medium city 16 s."""
+        P = self.patches
+        return (np.array([p.label for p in P]), np.array([p.origin for p in P], np.float64).reshape(-1, 2),
+                np.array([p.scale for p in P], np.float64), np.array([p.at for p in P], np.float64).reshape(-1, 2),
+                np.array([p.page for p in P]))
 
 
 def connected_patches(labels: np.ndarray, pairs: np.ndarray) -> np.ndarray:

@@ -125,9 +125,9 @@ def write_glb(path: Path, model: TexturedModel, extras: dict) -> Path:
     """One primitive per page with its PNG as base colour; `extras` into asset.extras.
 
     trimesh re-encodes every texture with PIL's default deflate level, most of a
-    minute for the medium city's eight 4096 px pages, on top of the OBJ's own PNGs;
-    so it gets a 1 x 1 placeholder per page, coloured with the page number, and the
-    pages' fast PNGs replace the placeholders in the written GLB."""
+    minute for the medium city's eight 4096 px pages, on top of the OBJ's own PNGs.
+    So trimesh lays out the GLB around a 1 x 1 stand-in image per page, coloured
+    with the page number, and `_rewrite_glb` puts each page's fast PNG in its place."""
     import trimesh
     from PIL import Image
 
@@ -152,8 +152,8 @@ def write_glb(path: Path, model: TexturedModel, extras: dict) -> Path:
 
 
 def _rewrite_glb(glb: bytes, extras: dict, pngs: dict[int, bytes]) -> bytes:
-    """The GLB with asset.extras set and each placeholder image (a 1 x 1 PNG whose
-    red + 256 green is the page number) replaced by that page's PNG."""
+    """The GLB with asset.extras set and each 1 x 1 stand-in image (red + 256 green
+    is the page number) replaced by that page's PNG; buffer views re-laid out."""
     import io
 
     from PIL import Image
@@ -169,18 +169,21 @@ def _rewrite_glb(glb: bytes, extras: dict, pngs: dict[int, bytes]) -> bytes:
         blen, btype = struct.unpack_from("<I4s", rest, 0)
         binary = rest[8:8 + blen]
         views = doc.get("bufferViews", [])
+
+        def view_bytes(v: dict) -> bytes:
+            start = v.get("byteOffset", 0)
+            return binary[start:start + v["byteLength"]]
+
         swap = {}
         for im in doc.get("images", []):
-            v = views[im["bufferView"]]
-            raw = binary[v.get("byteOffset", 0):v.get("byteOffset", 0) + v["byteLength"]]
-            px = Image.open(io.BytesIO(raw)).convert("RGB")
+            px = Image.open(io.BytesIO(view_bytes(views[im["bufferView"]]))).convert("RGB")
             if px.size == (1, 1):
                 r, g, _ = px.getpixel((0, 0))
                 if r + 256 * g in pngs:
                     swap[im["bufferView"]] = pngs[r + 256 * g]
         parts, offset = [], 0
         for i, v in enumerate(views):
-            chunk = swap.get(i, binary[v.get("byteOffset", 0):v.get("byteOffset", 0) + v["byteLength"]])
+            chunk = swap[i] if i in swap else view_bytes(v)
             v["byteOffset"], v["byteLength"] = offset, len(chunk)
             chunk += b"\0" * (-len(chunk) % 4)
             parts.append(chunk)
