@@ -194,12 +194,27 @@ def _add_to_shelf(at: Atlas, shelf: int, field: np.ndarray, inside: np.ndarray, 
 
 
 def _nearest_inside(inside: np.ndarray):
-    from scipy.ndimage import distance_transform_edt
+    """(rows, cols) of the nearest texel of `inside` for every texel. OpenCV's labelled
+    distance transform (5x5 mask: the nearest texel can be off by a texel far out in
+    the padding) is an order of magnitude faster than scipy's exact one, which took
+    most of the seam steps' minute and a half on the medium city's shelves."""
+    import cv2
 
     if inside.all() or not inside.any():
         return np.indices(inside.shape)
-    _, idx = distance_transform_edt(~inside, return_indices=True)
-    return idx[0], idx[1]
+    src = (~inside).astype(np.uint8)
+    _, lab = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    # DIST_LABEL_PIXEL numbers the zero texels 1, 2, ... in row-major order
+    near = np.flatnonzero(src.ravel() == 0)[lab.ravel() - 1]
+    r, c = np.divmod(near, inside.shape[1])
+    return r.reshape(inside.shape), c.reshape(inside.shape)
+
+
+def _depth_inside(inside: np.ndarray) -> np.ndarray:
+    """Euclidean distance of every inside texel to the nearest texel outside."""
+    import cv2
+
+    return cv2.distanceTransform(inside.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float64)
 
 
 def apply_offsets(at: Atlas, faces: np.ndarray, g: np.ndarray, keys: np.ndarray) -> None:
@@ -214,7 +229,6 @@ def apply_offsets(at: Atlas, faces: np.ndarray, g: np.ndarray, keys: np.ndarray)
 
 def local_poisson(at: Atlas, views: list, faces: np.ndarray, s: SeamSamples, strip_px: int) -> int:
     """Poisson editing of a `strip_px` border strip of every chart; returns the edited texels."""
-    from scipy.ndimage import distance_transform_edt
     from scipy.sparse import coo_matrix
     from scipy.sparse.linalg import cg
 
@@ -236,11 +250,11 @@ def local_poisson(at: Atlas, views: list, faces: np.ndarray, s: SeamSamples, str
         if not len(tex) or not np.abs(val).max() > 0.5:
             continue
         bval, inside, _ = _shelf_field(at, shelf, tex, val)
-        dist = distance_transform_edt(inside)
+        dist = _depth_inside(inside)
         border = inside & (dist <= 1.0)
         strip = inside & (dist > 1.0) & (dist < strip_px)
         # only where a noticeable step remains (after the global adjustment most seams are level)
-        near_border = distance_transform_edt(~border, return_indices=True)[1]
+        near_border = _nearest_inside(border)
         nb_val = bval[near_border[0], near_border[1]]
         strip &= np.abs(nb_val).max(axis=2) >= MIN_STEP
         if not strip.any():
