@@ -147,20 +147,33 @@ def global_offsets(at: Atlas, views: list, faces: np.ndarray, s: SeamSamples, sm
 
 def _texel_values(at: Atlas, faces: np.ndarray, per_var: np.ndarray, keys: np.ndarray, patches: list[int]
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """(flat page texels, barycentric mix (n, 3) of per-(vertex, patch) values) of some patches."""
+    """(flat page texels, barycentric mix (n, 3) of per-(vertex, patch) values) of some patches.
+
+    Vectorised over the patches: the medium city has 129k of them, and a few small
+    numpy calls per patch, twice per shelf pass, cost most of the seam steps' time."""
     P = len(at.patches)
-    tex, val = [], []
-    for k in patches:
-        p = at.patches[k]
-        if p.label == UNLABELLED or p.texels is None or not len(p.texels):
-            continue
-        vv = per_var[np.searchsorted(keys, p.verts.astype(np.int64) * P + k)]
-        tv = p.local_faces(faces)[p.texel_face]
-        tex.append(p.texels)
-        val.append(np.einsum("nk,nkc->nc", p.texel_bary, vv[tv]))
-    if not tex:
+    use = [k for k in patches if at.patches[k].label != UNLABELLED and at.patches[k].texels is not None
+           and len(at.patches[k].texels)]
+    if not use:
         return np.zeros(0, np.int64), np.zeros((0, 3))
-    return np.concatenate(tex), np.concatenate(val)
+    ps = [at.patches[k] for k in use]
+    pid = np.asarray(use, np.int64)
+    nv = np.array([len(q.verts) for q in ps])
+    nf = np.array([len(q.faces) for q in ps])
+    nt = np.array([len(q.texels) for q in ps])
+    verts = np.concatenate([q.verts for q in ps]).astype(np.int64)
+    vpatch = np.repeat(pid, nv)
+    var = np.searchsorted(keys, verts * P + vpatch)            # variable of every (patch, vertex)
+    # each patch face's corners as rows of `verts`: (patch, vertex) pairs sorted as concatenated
+    span = int(faces.max()) + 1 if len(faces) else 1
+    fcorner = faces[np.concatenate([q.faces for q in ps])].astype(np.int64)
+    fpatch = np.repeat(pid, nf)
+    row = np.searchsorted(vpatch * span + verts, fpatch[:, None] * span + fcorner)
+    first_face = np.r_[0, np.cumsum(nf)[:-1]]
+    tface = np.concatenate([q.texel_face for q in ps]).astype(np.int64) + np.repeat(first_face, nt)
+    bary = np.concatenate([q.texel_bary for q in ps])
+    val = np.einsum("nk,nkc->nc", bary, per_var[var[row[tface]]])
+    return np.concatenate([q.texels for q in ps]), val
 
 
 def _by_shelf(at: Atlas) -> list[list[int]]:
@@ -196,8 +209,7 @@ def _add_to_shelf(at: Atlas, shelf: int, field: np.ndarray, inside: np.ndarray, 
 def _nearest_inside(inside: np.ndarray):
     """(rows, cols) of the nearest texel of `inside` for every texel. OpenCV's labelled
     distance transform (5x5 mask: the nearest texel can be off by a texel far out in
-    the padding) is an order of magnitude faster than scipy's exact one, which took
-    most of the seam steps' minute and a half on the medium city's shelves."""
+    the padding) is an order of magnitude faster than scipy's exact one."""
     import cv2
 
     if inside.all() or not inside.any():

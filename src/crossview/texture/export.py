@@ -12,6 +12,7 @@ import json
 import shutil
 import struct
 from dataclasses import dataclass
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 
@@ -32,6 +33,12 @@ class TexturedModel:
     face_page: np.ndarray     # (m,) page of each face
     source_face: np.ndarray   # (m,) face of the input mesh
     pages: list               # (H, W, 3) uint8 RGB
+
+    @cached_property
+    def page_pngs(self) -> list[bytes]:
+        """Each page PNG-encoded once, for the OBJ's files and the GLB alike (17 s of
+        encoding for the medium city's pages when each writer did its own)."""
+        return [_png(img) for img in self.pages]
 
 
 def assemble(patches: list[Patch], vertices: np.ndarray, faces: np.ndarray, pages: list[np.ndarray]
@@ -63,8 +70,8 @@ def _png(image: np.ndarray) -> bytes:
 def write_obj(folder: Path, model: TexturedModel, stem: str = "model") -> Path:
     """stem.obj + stem.mtl + textures/page_NN.png (companions first, so the OBJ implies them)."""
     names = [f"textures/page_{k:02d}.png" for k in range(len(model.pages))]
-    for name, img in zip(names, model.pages):
-        write_bytes(folder / name, _png(img))
+    for name, png in zip(names, model.page_pngs):
+        write_bytes(folder / name, png)
     mtl = ["# crossview texture atlas"]
     for k, name in enumerate(names):
         mtl += [f"newmtl page_{k:02d}", "Ka 1 1 1", "Kd 1 1 1", "Ks 0 0 0", "d 1", "illum 1", f"map_Kd {name}", ""]
@@ -133,7 +140,7 @@ def write_glb(path: Path, model: TexturedModel, extras: dict) -> Path:
 
     scene = trimesh.Scene()
     pngs = {}
-    for k, img in enumerate(model.pages):
+    for k in range(len(model.pages)):
         sel = np.flatnonzero(model.face_page == k)
         if not sel.size:
             continue
@@ -145,7 +152,7 @@ def write_glb(path: Path, model: TexturedModel, extras: dict) -> Path:
         vis = trimesh.visual.TextureVisuals(uv=model.uv[used], material=mat)
         tm = trimesh.Trimesh(model.vertices[used], inv.reshape(-1, 3), visual=vis, process=False)
         scene.add_geometry(tm, node_name=f"page_{k:02d}", geom_name=f"page_{k:02d}")
-        pngs[k] = _png(img)
+        pngs[k] = model.page_pngs[k]
     data = scene.export(file_type="glb")
     write_bytes(path, _rewrite_glb(data, extras, pngs))
     return path
