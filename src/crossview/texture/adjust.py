@@ -53,10 +53,12 @@ def page_positions(at: Atlas, views: list, which: np.ndarray, xyz: np.ndarray) -
     labels, origins, scales, offsets, pages = at.patch_table
     label, origin, scale, offset, page = labels[which], origins[which], scales[which], offsets[which], pages[which]
     px = np.zeros((len(xyz), 2))
-    for lab in np.unique(label):
+    # grouped by one sort: a mask per view over all samples cost the medium city 9 s
+    order = np.argsort(label, kind="stable")
+    labs, start = np.unique(label[order], return_index=True)
+    for lab, sel in zip(labs, np.split(order, start[1:])):
         if lab == UNLABELLED:
             continue
-        sel = np.flatnonzero(label == lab)
         px[sel], _ = views[lab].project(xyz[sel])
     return page, (px - origin + 0.5) * scale[:, None] - 0.5 + offset
 
@@ -206,6 +208,15 @@ def _add_to_shelf(at: Atlas, shelf: int, field: np.ndarray, inside: np.ndarray, 
     at.pages[page][y0:y0 + h] = np.clip(np.rint(rows + full), 0, 255).astype(np.uint8)
 
 
+def _add_at(at: Atlas, shelf: int, flat: np.ndarray, values: np.ndarray) -> None:
+    """page += values (float32, (n, 3)) at the shelf's flat texel indices `flat`."""
+    page, y0, _ = at.shelves[shelf]
+    W = at.pages[page].shape[1]
+    pix = at.pages[page].reshape(-1, 3)
+    k = flat + y0 * W
+    pix[k] = np.clip(np.rint(pix[k].astype(np.float32) + values), 0, 255).astype(np.uint8)
+
+
 def _nearest_inside(inside: np.ndarray):
     """(rows, cols) of the nearest texel of `inside` for every texel. OpenCV's labelled
     distance transform (5x5 mask: the nearest texel can be off by a texel far out in
@@ -262,39 +273,41 @@ def local_poisson(at: Atlas, views: list, faces: np.ndarray, s: SeamSamples, str
         if not len(tex) or not np.abs(val).max() > 0.5:
             continue
         bval, inside, _ = _shelf_field(at, shelf, tex, val)
-        dist = _depth_inside(inside)
-        border = inside & (dist <= 1.0)
-        strip = inside & (dist > 1.0) & (dist < strip_px)
-        # only where a noticeable step remains (after the global adjustment most seams are level)
-        near_border = _nearest_inside(border)
-        nb_val = bval[near_border[0], near_border[1]]
-        strip &= np.abs(nb_val).max(axis=2) >= MIN_STEP
-        if not strip.any():
-            continue
         h, w = inside.shape
-        bval[~border] = 0.0
+        dist = _depth_inside(inside).ravel()
+        border = (inside.ravel() & (dist <= 1.0))
+        # Only the strip's texels are touched below: whole-shelf passes over the
+        # medium city's 134 M texels were most of this step's time.
+        cand = np.flatnonzero(inside.ravel() & (dist > 1.0) & (dist < strip_px))
+        nr, nc = _nearest_inside(border.reshape(h, w))
+        bflat = bval.reshape(-1, 3)
+        nb_val = bflat[nr.ravel()[cand] * w + nc.ravel()[cand]]
+        # only where a noticeable step remains (after the global adjustment most seams are level)
+        keep = np.abs(nb_val).max(axis=1) >= MIN_STEP
+        unk, nb_val = cand[keep], nb_val[keep]
+        if not len(unk):
+            continue
         idx = np.full(h * w, -1, np.int64)
-        unk = np.flatnonzero(strip.ravel())
         idx[unk] = np.arange(len(unk))
         r, c = np.divmod(unk, w)
         rows, cols, vals = [np.arange(len(unk))], [np.arange(len(unk))], [np.full(len(unk), 4.0)]
         rhs = np.zeros((len(unk), 3))
-        bflat = bval.reshape(-1, 3)
         for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
             nb = np.clip(r + dr, 0, h - 1) * w + np.clip(c + dc, 0, w - 1)
             j = idx[nb]
             known = j < 0
             rows.append(np.flatnonzero(~known)); cols.append(j[~known]); vals.append(-np.ones(int((~known).sum())))
-            rhs[known] += bflat[nb[known]]          # border values; the strip's inner edge is 0
+            nbk = nb[known]
+            # border values; the strip's inner edge (and anything else off the border) is 0
+            rhs[known] += bflat[nbk] * border[nbk][:, None]
         L = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                        shape=(len(unk), len(unk))).tocsr()
-        fall = np.clip(1.0 - (dist - 1.0) / max(strip_px - 1.0, 1.0), 0, 1)[..., None]
-        guess = (nb_val * fall).reshape(-1, 3)[unk]
-        corr = bval.copy()
+        fall = np.clip(1.0 - (dist[unk] - 1.0) / max(strip_px - 1.0, 1.0), 0, 1)[:, None]
+        guess = nb_val * fall
+        x = np.empty((len(unk), 3), np.float32)
         for ch in range(3):
-            x, _ = cg(L, rhs[:, ch], x0=guess[:, ch], rtol=1e-3, maxiter=POISSON_ITERATIONS)
-            corr.reshape(-1, 3)[unk, ch] = x
-        corr[~(border | strip)] = 0.0
-        _add_to_shelf(at, shelf, corr, inside, None)
-        edited += int(border.sum() + strip.sum())
+            x[:, ch], _ = cg(L, rhs[:, ch], x0=guess[:, ch], rtol=1e-3, maxiter=POISSON_ITERATIONS)
+        on_border = np.flatnonzero(border)
+        _add_at(at, shelf, np.concatenate([on_border, unk]), np.concatenate([bflat[on_border], x]))
+        edited += int(len(on_border) + len(unk))
     return edited
