@@ -154,8 +154,8 @@ def _texel_values(at: Atlas, faces: np.ndarray, per_var: np.ndarray, keys: np.nd
     Vectorised over the patches: the medium city has 129k of them, and a few small
     numpy calls per patch, twice per shelf pass, cost most of the seam steps' time."""
     P = len(at.patches)
-    use = [k for k in patches if at.patches[k].label != UNLABELLED and at.patches[k].texels is not None
-           and len(at.patches[k].texels)]
+    use = [k for k in patches
+           if (q := at.patches[k]).label != UNLABELLED and q.texels is not None and len(q.texels)]
     if not use:
         return np.zeros(0, np.int64), np.zeros((0, 3))
     ps = [at.patches[k] for k in use]
@@ -185,8 +185,8 @@ def _by_shelf(at: Atlas) -> list[list[int]]:
     return out
 
 
-def _shelf_field(at: Atlas, shelf: int, tex: np.ndarray, val: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """(field (h, W, 3) float32 of the values on the shelf's rows, inside mask, first flat index)."""
+def _shelf_field(at: Atlas, shelf: int, tex: np.ndarray, val: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(field (h, W, 3) float32 of the values on the shelf's rows, inside mask)."""
     page, y0, y1 = at.shelves[shelf]
     W = at.pages[page].shape[1]
     h = min(y1, at.pages[page].shape[0]) - y0
@@ -195,26 +195,25 @@ def _shelf_field(at: Atlas, shelf: int, tex: np.ndarray, val: np.ndarray) -> tup
     loc = tex - y0 * W
     f[loc] = val
     inside[loc] = True
-    return f.reshape(h, W, 3), inside.reshape(h, W), y0 * W
+    return f.reshape(h, W, 3), inside.reshape(h, W)
 
 
-def _add_to_shelf(at: Atlas, shelf: int, field: np.ndarray, inside: np.ndarray, near) -> None:
-    """page += field; with `near` (nearest inside texel of each texel) the padding around the
-    charts takes its nearest inside texel's value, else only inside texels change."""
+def _add_to_shelf(at: Atlas, shelf: int, field: np.ndarray, near) -> None:
+    """page += field, every texel taking the value of its nearest inside texel `near`
+    (so the padding around the charts moves with them)."""
     page, y0, _ = at.shelves[shelf]
     h = field.shape[0]
-    full = field if near is None else field[near[0], near[1]]
     rows = at.pages[page][y0:y0 + h].astype(np.float32)
-    at.pages[page][y0:y0 + h] = np.clip(np.rint(rows + full), 0, 255).astype(np.uint8)
+    at.pages[page][y0:y0 + h] = np.clip(np.rint(rows + field[near[0], near[1]]), 0, 255).astype(np.uint8)
 
 
 def _add_at(at: Atlas, shelf: int, flat: np.ndarray, values: np.ndarray) -> None:
     """page += values (float32, (n, 3)) at the shelf's flat texel indices `flat`."""
     page, y0, _ = at.shelves[shelf]
-    W = at.pages[page].shape[1]
-    pix = at.pages[page].reshape(-1, 3)
-    k = flat + y0 * W
-    pix[k] = np.clip(np.rint(pix[k].astype(np.float32) + values), 0, 255).astype(np.uint8)
+    img = at.pages[page]
+    r, c = np.divmod(flat, img.shape[1])
+    r += y0
+    img[r, c] = np.clip(np.rint(img[r, c].astype(np.float32) + values), 0, 255).astype(np.uint8)
 
 
 def _nearest_inside(inside: np.ndarray):
@@ -246,8 +245,8 @@ def apply_offsets(at: Atlas, faces: np.ndarray, g: np.ndarray, keys: np.ndarray)
         tex, val = _texel_values(at, faces, g, keys, members)
         if not len(tex):
             continue
-        f, inside, _ = _shelf_field(at, shelf, tex, val)
-        _add_to_shelf(at, shelf, f, inside, _nearest_inside(inside))
+        f, inside = _shelf_field(at, shelf, tex, val)
+        _add_to_shelf(at, shelf, f, _nearest_inside(inside))
 
 
 def local_poisson(at: Atlas, views: list, faces: np.ndarray, s: SeamSamples, strip_px: int) -> int:
@@ -272,7 +271,7 @@ def local_poisson(at: Atlas, views: list, faces: np.ndarray, s: SeamSamples, str
         tex, val = _texel_values(at, faces, half, keys, members)
         if not len(tex) or not np.abs(val).max() > 0.5:
             continue
-        bval, inside, _ = _shelf_field(at, shelf, tex, val)
+        bval, inside = _shelf_field(at, shelf, tex, val)
         h, w = inside.shape
         dist = _depth_inside(inside).ravel()
         border = (inside.ravel() & (dist <= 1.0))
