@@ -84,3 +84,25 @@ def test_outlier_observations_are_removed():
     res = bundle.adjust(smap, K_TRUE, list(range(6)), refine_focal=False, refine_pp=False, refine_dist=False)
     assert res.removed >= 20
     assert (kf.pids[bad] < 0).all()
+
+
+def test_remove_outliers_drops_exactly_the_bad_observations_of_each_keyframe():
+    rng = np.random.default_rng(3)
+    pts, poses = scene(rng, n_cams=6, n_pts=300)
+    smap = build_map(K_TRUE, pts, poses, rng, noise=0.0)
+    bad = {}
+    for k, shift in ((1, 30.0), (3, -12.0), (5, 8.0)):
+        kf = smap.keyframes[k]
+        rows = np.flatnonzero(kf.pids >= 0)[k::7][:15]
+        kf.kp[rows] += shift
+        bad[k] = set(kf.pids[rows].tolist())
+    before = {p: dict(o) for p, o in enumerate(smap.obs) if smap.alive[p]}
+    pids = [p for p in before]
+    removed = bundle.remove_outliers(smap, K_TRUE, pids, max_px=4.0)
+    assert removed == sum(len(s) for s in bad.values())
+    for p, o in before.items():
+        expect = {k: r for k, r in o.items() if p not in bad.get(k, ())}
+        if len(expect) < 2:
+            assert not smap.alive[p]
+        else:
+            assert smap.obs[p] == expect

@@ -37,13 +37,14 @@ def adjust(smap: SlamMap, K: Intrinsics, variable: list[int], *, fixed: list[int
     import pycolmap
 
     variable = sorted(set(variable))
+    obs = smap.obs
     pids = smap.points_of(variable)
-    pids = pids[[len(smap.obs[p]) >= min_obs for p in pids.tolist()]] if len(pids) else pids
+    if len(pids):
+        pids = pids[np.fromiter((len(obs[p]) for p in pids.tolist()), np.int64, len(pids)) >= min_obs]
     kf_set = set(variable)
-    fixed_set = set(fixed or [])
-    for p in pids.tolist():
-        fixed_set.update(k for k in smap.obs[p] if k not in kf_set)
-    fixed_set -= kf_set
+    seen = np.fromiter((k for p in pids.tolist() for k in obs[p]), np.int64)
+    # every keyframe seeing an adjusted point is in the problem: the others held fixed
+    fixed_set = (set(fixed or []) | set(np.unique(seen).tolist())) - kf_set
     used = sorted(kf_set | fixed_set)
     if len(pids) < 10 or len(used) < 2:
         return BAResult(K, 0, 0, 0.0, 0.0)
@@ -54,15 +55,16 @@ def adjust(smap: SlamMap, K: Intrinsics, variable: list[int], *, fixed: list[int
         kf = smap.keyframes[k]
         im = pycolmap.Image(name=f"kf{k}", keypoints=to_colmap_pixels(kf.kp), camera_id=1, image_id=k + 1)
         rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(kf.pose.R), kf.pose.t))
-    used_set = set(used)
     colmap_pid = {}
     n_obs = 0
     for p in pids.tolist():
-        els = [pycolmap.TrackElement(k + 1, r) for k, r in smap.obs[p].items() if k in used_set]
-        if len(els) < 2:
+        if len(obs[p]) < 2:
             continue
-        colmap_pid[p] = rec.add_point3D(smap.xyz[p], pycolmap.Track(els))
-        n_obs += len(els)
+        track = pycolmap.Track()
+        for k, r in obs[p].items():
+            track.add_element(k + 1, r)
+        colmap_pid[p] = rec.add_point3D(smap.xyz[p], track)
+        n_obs += len(obs[p])
 
     config = pycolmap.BundleAdjustmentConfig()
     for k in used:
@@ -130,15 +132,16 @@ def remove_outliers(smap: SlamMap, K: Intrinsics, pids: list[int], max_px: float
     """Drop observations reprojecting farther than max_px; points left with < 2 die."""
     if not pids:
         return 0
-    # vectorised over all observations of the points
-    P, Kf, R = [], [], []
-    for p in pids:
-        for k, r in smap.obs[p].items():
-            P.append(p); Kf.append(k); R.append(r)
-    P, Kf, R = np.array(P), np.array(Kf), np.array(R)
-    err = np.full(len(P), np.inf)
-    for k in np.unique(Kf).tolist():
-        sel = np.flatnonzero(Kf == k)
+    obs = smap.obs
+    lens = np.fromiter((len(obs[p]) for p in pids), np.int64, len(pids))
+    n = int(lens.sum())
+    P = np.repeat(np.asarray(pids, np.int64), lens)
+    Kf = np.fromiter((k for p in pids for k in obs[p]), np.int64, n)
+    R = np.fromiter((r for p in pids for r in obs[p].values()), np.int64, n)
+    err = np.full(n, np.inf)
+    order = np.argsort(Kf, kind="stable")          # per keyframe, in observation order
+    kfs, starts = np.unique(Kf[order], return_index=True)
+    for k, sel in zip(kfs.tolist(), np.split(order, starts[1:])):
         kf = smap.keyframes[k]
         Xc = kf.pose.apply(smap.xyz[P[sel]])
         ok = Xc[:, 2] > 1e-6

@@ -26,7 +26,7 @@ class OrbExtractor:
         kps = self.orb.detect(gray, None)
         if not kps:
             return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
-        pts = np.array([k.pt for k in kps])
+        pts = cv2.KeyPoint_convert(kps).astype(np.float64)
         resp = np.array([k.response for k in kps])
         gy, gx = self.grid
         h, w = gray.shape[:2]
@@ -42,7 +42,7 @@ class OrbExtractor:
         kps, desc = self.orb.compute(gray, kps)
         if desc is None or not kps:
             return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
-        pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 1, 2)
+        pts = cv2.KeyPoint_convert(kps).reshape(-1, 1, 2)
         # ORB keypoints of the coarse pyramid levels sit on a 1.2^level pixel grid:
         # sub-pixel corners on the full image are what makes the BA metric
         pts = cv2.cornerSubPix(gray, pts, (3, 3), (-1, -1), self._crit)
