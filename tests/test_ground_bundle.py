@@ -97,8 +97,7 @@ def test_remove_outliers_drops_exactly_the_bad_observations_of_each_keyframe():
         kf.kp[rows] += shift
         bad[k] = set(kf.pids[rows].tolist())
     before = {p: dict(o) for p, o in enumerate(smap.obs) if smap.alive[p]}
-    pids = [p for p in before]
-    removed = bundle.remove_outliers(smap, K_TRUE, pids, max_px=4.0)
+    removed = bundle.remove_outliers(smap, K_TRUE, list(before), max_px=4.0)
     assert removed == sum(len(s) for s in bad.values())
     for p, o in before.items():
         expect = {k: r for k, r in o.items() if p not in bad.get(k, ())}

@@ -42,9 +42,8 @@ def adjust(smap: SlamMap, K: Intrinsics, variable: list[int], *, fixed: list[int
     if len(pids):
         pids = pids[np.fromiter((len(obs[p]) for p in pids.tolist()), np.int64, len(pids)) >= min_obs]
     kf_set = set(variable)
-    seen = np.fromiter((k for p in pids.tolist() for k in obs[p]), np.int64)
     # every keyframe seeing an adjusted point is in the problem: the others held fixed
-    fixed_set = (set(fixed or []) | set(np.unique(seen).tolist())) - kf_set
+    fixed_set = (set(fixed or []) | set(np.unique(smap.observations(pids)[1]).tolist())) - kf_set
     used = sorted(kf_set | fixed_set)
     if len(pids) < 10 or len(used) < 2:
         return BAResult(K, 0, 0, 0.0, 0.0)
@@ -132,13 +131,8 @@ def remove_outliers(smap: SlamMap, K: Intrinsics, pids: list[int], max_px: float
     """Drop observations reprojecting farther than max_px; points left with < 2 die."""
     if not pids:
         return 0
-    obs = smap.obs
-    lens = np.fromiter((len(obs[p]) for p in pids), np.int64, len(pids))
-    n = int(lens.sum())
-    P = np.repeat(np.asarray(pids, np.int64), lens)
-    Kf = np.fromiter((k for p in pids for k in obs[p]), np.int64, n)
-    R = np.fromiter((r for p in pids for r in obs[p].values()), np.int64, n)
-    err = np.full(n, np.inf)
+    P, Kf, R = smap.observations(pids)
+    err = np.full(len(P), np.inf)
     order = np.argsort(Kf, kind="stable")          # per keyframe, in observation order
     kfs, starts = np.unique(Kf[order], return_index=True)
     for k, sel in zip(kfs.tolist(), np.split(order, starts[1:])):

@@ -118,5 +118,14 @@ class SlamMap:
         u = np.unique(np.concatenate(ids))
         return u[self.alive[u]]
 
+    def observations(self, pids) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(point, keyframe, keypoint row) of every observation of `pids`, in point order."""
+        pids = np.asarray(pids, np.int64)
+        obs = self.obs
+        lens = np.fromiter((len(obs[p]) for p in pids.tolist()), np.int64, len(pids))
+        n = int(lens.sum())
+        return (np.repeat(pids, lens), np.fromiter((k for p in pids.tolist() for k in obs[p]), np.int64, n),
+                np.fromiter((r for p in pids.tolist() for r in obs[p].values()), np.int64, n))
+
     def n_alive(self) -> int:
         return int(self.alive[:self.n].sum())
