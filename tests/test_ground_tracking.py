@@ -288,3 +288,38 @@ def test_top_k_neighbours_survive_one_that_cannot_see(corridor):
     X, _, _ = dense._backproject(Kn, top2["depth"], poses[4], stride=2)
     d = np.min(np.abs(np.stack([X[:, 0] + 4, X[:, 0] - 4, X[:, 1] - 1.6, X[:, 1] + 4, X[:, 2] - 80], 1)), axis=1)
     assert np.median(d) < 0.08
+
+
+def test_fusion_drops_points_beyond_the_max_depth(corridor):
+    """With the true poses, the fused cloud keeps points deeper than 6 m without a depth
+    limit, and none with one."""
+    import logging
+
+    from crossview.executor import Executor
+    from crossview.ground import dense
+    from crossview.ground.slam_map import Keyframe, SlamMap
+
+    imgs, poses = corridor
+    rng = np.random.default_rng(0)
+    # sparse points on the side walls for the plane sweep's depth range
+    pts = np.c_[rng.choice([-4.0, 4.0], 200), rng.uniform(-3, 1.5, 200), rng.uniform(2, 60, 200)]
+    smap = SlamMap()
+    smap._grow(len(pts))
+    smap.xyz[:len(pts)], smap.alive[:len(pts)], smap.n = pts, True, len(pts)
+    smap.obs = [{} for _ in pts]
+    for i in range(0, 9, 2):
+        smap.add_keyframe(Keyframe(i, poses[i], np.zeros((len(pts), 2)), np.zeros((len(pts), 32), np.uint8),
+                                   np.arange(len(pts)), np.zeros((len(pts), 3), np.uint8)))
+    cfg = Config().ground.dense.model_copy(update={"neighbours": 4, "keyframe_step": 1, "consistency_views": 1})
+    images = {i: imgs[i] for i in range(9)}
+    log = logging.getLogger("test")
+    with Executor("sync") as ex:
+        full, _ = dense.reconstruct(smap, K_SCENE, images, cfg, ex, log)
+        near, _ = dense.reconstruct(smap, K_SCENE, images, cfg, ex, log, max_depth=6.0)
+    assert len(full) > 200 and 0 < len(near) < len(full)
+    own = near.visibility.ids[near.visibility.offsets[:-1]] - 1          # each point's own keyframe (frame)
+    z = np.array([poses[f].apply(x[None])[0, 2] for f, x in zip(own, near.xyz)])
+    assert z.max() <= 6.0 + 1e-6
+    own_f = full.visibility.ids[full.visibility.offsets[:-1]] - 1
+    zf = np.array([poses[f].apply(x[None])[0, 2] for f, x in zip(own_f, full.xyz)])
+    assert (zf > 6.0).sum() > 0.1 * len(full)

@@ -107,6 +107,9 @@ class DenseGroundConfig(_Section):
     max_image_size: int = Field(960, ge=64)
     consistency_views: int = Field(2, ge=1, description="views that must agree for a depth to be kept")
     consistency_rel_depth: float = Field(0.01, gt=0, lt=1)
+    max_depth_m: float | None = Field(12.0, gt=0, description="dense points farther than this from their "
+                                      "keyframe are dropped, when the ground frame is metric (camera height or "
+                                      "GPS); null: none")
     downscale: int | None = Field(None, ge=1, le=8, description="depth maps on images reduced by this factor; "
                                   "default: the largest that keeps min_depth_image_px on the long side")
     min_depth_image_px: int = Field(480, ge=64, description="long side of the depth maps when downscale is unset")
@@ -114,6 +117,21 @@ class DenseGroundConfig(_Section):
     planes: int = Field(48, ge=8, le=512, description="plane-sweep depth hypotheses")
     top_k: int = Field(2, ge=1, le=20, description="a pixel's matching score: the mean over its k best "
                        "neighbours (occlusion and leaving the view do not veto it)")
+
+
+class HeightScaleConfig(_Section):
+    """Scale drift levelled by the camera's height above the road (ground/height_scale.py)."""
+
+    enabled: bool = Field(True, description="vehicle video: each segment's scale is levelled so that the camera "
+                          "stays at one height above the road plane under it; the final BA holds the keyframes "
+                          "there. Off for hand-held video")
+    camera_height_m: float | None = Field(None, gt=0, description="the camera's height above the road, which makes "
+                                          "the ground frame metric; unset: registration.camera_height_m")
+    window_keyframes: int = Field(41, ge=3, description="running median of the per-keyframe heights")
+    min_coverage: float = Field(0.5, ge=0, le=1, description="keyframes with a road plane needed to level a "
+                                "segment")
+    prior_sigma: float = Field(0.5, gt=0, description="the final BA's position prior per keyframe, in camera "
+                               "heights")
 
 
 class GroundConfig(_Section):
@@ -149,6 +167,7 @@ class GroundConfig(_Section):
                             "frame is then UTM minus an origin (report.json: gps). The ground bench runs "
                             "without GPS")
     bundle: BundleConfig = BundleConfig()
+    height_scale: HeightScaleConfig = HeightScaleConfig()
     dense: DenseGroundConfig = DenseGroundConfig()
 
 

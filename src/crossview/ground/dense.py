@@ -132,8 +132,9 @@ def _lookup(K: Intrinsics, depth: np.ndarray, pose: SE3, Xw: np.ndarray):
 
 
 def reconstruct(smap, K: Intrinsics, images: dict[int, np.ndarray], cfg, executor, log,
-                stride: int = 2) -> tuple[PointCloud, dict]:
-    """Depth maps of every keyframe with an image, consistency-filtered and fused."""
+                stride: int = 2, max_depth: float | None = None) -> tuple[PointCloud, dict]:
+    """Depth maps of every keyframe with an image, consistency-filtered and fused;
+    points deeper than `max_depth` (map units) in their keyframe are dropped."""
     kfs = [i for i, kf in enumerate(smap.keyframes) if kf.frame in images][::cfg.keyframe_step]
     if len(kfs) < 3:
         return PointCloud(np.zeros((0, 3))), {"dense_keyframes": 0}
@@ -185,6 +186,8 @@ def reconstruct(smap, K: Intrinsics, images: dict[int, np.ndarray], cfg, executo
             continue
         A = np.stack(agree, axis=1)
         keep = A.sum(1) >= cfg.consistency_views
+        if max_depth is not None:
+            keep &= pose.apply(Xw)[:, 2] <= max_depth
         if not keep.any():
             continue
         ids = np.array([smap.keyframes[j].frame + 1 for j in nbs[i] if j in depth])

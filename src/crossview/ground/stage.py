@@ -49,6 +49,8 @@ def run(ctx) -> None:
     if not videos and not frame_files:
         raise InputError("no video (mp4/mov/mkv) and no frames/ folder", ws.ground_inputs)
     gps = _gps_track(ws, cfg, log)
+    # one physical height for the ground map's scale and the registration's
+    camera_height = cfg.height_scale.camera_height_m or ctx.cfg.registration.camera_height_m
     status: dict[int, tuple[float, str]] = {}
     tracker = None
     prev_gray = None
@@ -66,7 +68,7 @@ def run(ctx) -> None:
                 f, why = focal_guess(cfg, size[1], frame_files[0] if frame_files and not videos else None)
                 K0 = Intrinsics(size[1], size[0], f, f, (size[1] - 1) / 2, (size[0] - 1) / 2)
                 log.info("ground: %dx%d frames, focal guess %.1f px (%s)", size[1], size[0], f, why)
-                tracker = Tracker(K0, cfg, gps=gps)
+                tracker = Tracker(K0, cfg, gps=gps, camera_height_m=camera_height)
             if fr.bgr.shape[:2] != size:
                 status[fr.index] = (fr.time, f"size {fr.bgr.shape[1]}x{fr.bgr.shape[0]} differs from the first frame")
                 continue
@@ -133,8 +135,12 @@ def run(ctx) -> None:
 
     with rep.phase("dense"):
         clouds, dense_stats = [], {}
+        first = segments[main_ids[0]]
+        metric = (first.gps is not None and first.gps.ok) or (first.height is not None and first.height.ok)
+        max_depth = cfg.dense.max_depth_m if metric else None
+        rep.parameters["dense_max_depth_m"] = max_depth
         for smap in smaps:
-            c, st = dense.reconstruct(smap, K, kf_images, cfg.dense, ctx.executor, log)
+            c, st = dense.reconstruct(smap, K, kf_images, cfg.dense, ctx.executor, log, max_depth=max_depth)
             for k, v in st.items():
                 dense_stats[k] = dense_stats.get(k, 0) + v if "time" not in k else v
             if len(c):
@@ -165,6 +171,7 @@ def run(ctx) -> None:
                             "rms_rigid_m": [round(a.rms_rigid_m, 3) for a in on],
                             "rms_warped_m": [round(a.rms_warped_m, 3) for a in on],
                             "not_on_track": [a.reason for a in al if a is not None and not a.ok]}
+    rep.extra["height_scale"] = [segments[i].height.summary() for i in main_ids if segments[i].height is not None]
     unreg = len(status) - len(registered)
     if unreg:
         log.warning("ground: %d of %d frames not registered (%s); see ground/frames.csv", unreg, len(status),

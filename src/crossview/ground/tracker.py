@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 
 from crossview.geometry.pinhole import Intrinsics
 from crossview.geometry.transforms import SE3
-from crossview.ground import bundle, features, gps_prior, klt, twoview
+from crossview.ground import bundle, features, gps_prior, height_scale, klt, twoview
 from crossview.ground.slam_map import FrameTrack, Keyframe, SlamMap
 
 log = logging.getLogger("crossview.ground")
@@ -47,6 +47,7 @@ class Segment:
     anchor_kf: int = -1             # keyframe the bridged poses are relative to
     link: dict | None = None        # how this segment hangs on the previous one (see Tracker._link)
     gps: gps_prior.Alignment | None = None   # with a GPS track: how the segment was put on it
+    height: height_scale.HeightScale | None = None   # how its scale drift was levelled by the camera height
 
 
 @dataclass
@@ -78,9 +79,11 @@ def _angle_deg(R: np.ndarray) -> float:
 
 
 class Tracker:
-    def __init__(self, K: Intrinsics, cfg, extractor=None, gps: gps_prior.GpsTrack | None = None):
+    def __init__(self, K: Intrinsics, cfg, extractor=None, gps: gps_prior.GpsTrack | None = None,
+                 camera_height_m: float | None = None):
         self.K, self.cfg, self.b = K, cfg, cfg.bundle
         self.gps = gps
+        self.camera_height_m = camera_height_m     # the height-scale reference (None: the map's own unit)
         self.extract = extractor or features.OrbExtractor(cfg.n_features)
         self.segments: list[Segment] = []
         self.seg: Segment | None = None
@@ -532,6 +535,9 @@ class Tracker:
                   max_iterations=max_iterations, outlier_px=2 * self.thr)
         if final and self.seg.gps is not None and self.seg.gps.ok:
             kw.update(priors=self.seg.gps.priors, prior_sigma_m=b.gps_sigma_m)
+        elif final and self.seg.height is not None and self.seg.height.ok:
+            kw.update(priors=self.seg.height.priors,
+                      prior_sigma_m=self.cfg.height_scale.prior_sigma * self.seg.height.h_ref)
         if final and calib and b.refine_principal_point and self._focal_observable():
             res = self._self_calibrating(self.K, refine_pp=True, **kw)
             if b.refine_distortion:
@@ -551,8 +557,7 @@ class Tracker:
 
     def _put_on_gps(self, seg: Segment) -> None:
         """Align the closing segment to the GPS track (gps_prior): its final BA then
-        carries the fixes as priors. A bridge already started from this segment is
-        expressed in its anchor camera's frame, whose scale changes with it."""
+        carries the fixes as priors."""
         smap = seg.smap
         time_of = {tr.frame: tr.time for tr in seg.tracks}
         times = np.array([time_of.get(kf.frame, np.nan) for kf in smap.keyframes])
@@ -563,14 +568,38 @@ class Tracker:
             log.warning("ground: segment of %d keyframes not put on the GPS track: %s", len(smap.keyframes),
                         al.reason)
             return
-        seg.tracks, seg.bridged = gps_prior.apply_to_map(smap, per, seg.tracks, seg.bridged, seg.anchor_kf)
+        self._move_segment(seg, per)
+        log.info("ground: segment put on the GPS track (%s): %.2f m RMS after one similarity, %.2f m after "
+                 "the drift warp", al.reason, al.rms_rigid_m, al.rms_warped_m)
+
+    def _move_segment(self, seg: Segment, per: list) -> None:
+        """Move a closing segment by per-keyframe similarities. A bridge already started
+        from it is expressed in its anchor camera's frame, whose scale changes with it."""
+        seg.tracks, seg.bridged = gps_prior.apply_to_map(seg.smap, per, seg.tracks, seg.bridged, seg.anchor_kf)
         br = self.bridge
         if br is not None and br["seg"] is seg and 0 <= seg.anchor_kf < len(per):
             s = per[seg.anchor_kf].s
             br["C"], br["v_cam"] = br["C"] * s, br["v_cam"] * s
             br["poses"] = {f: SE3(P.R, P.t * s) for f, P in br["poses"].items()}
-        log.info("ground: segment put on the GPS track (%s): %.2f m RMS after one similarity, %.2f m after "
-                 "the drift warp", al.reason, al.rms_rigid_m, al.rms_warped_m)
+
+    def _level_scale(self, seg: Segment) -> None:
+        """Take the closing segment's scale drift out by the camera's height above the
+        road (height_scale); its final BA then holds the keyframes there."""
+        hc = self.cfg.height_scale
+        smap = seg.smap
+        pts = []
+        for kf in smap.keyframes:
+            p = kf.pids[kf.pids >= 0]
+            pts.append(smap.xyz[p[smap.alive[p]]])
+        hs, per = height_scale.estimate([kf.pose for kf in smap.keyframes], pts, window=hc.window_keyframes,
+                                        camera_height_m=self.camera_height_m, min_coverage=hc.min_coverage)
+        seg.height = hs
+        if not hs.ok:
+            log.info("ground: segment of %d keyframes keeps its scale drift: %s", len(smap.keyframes), hs.reason)
+            return
+        self._move_segment(seg, per)
+        log.info("ground: scale levelled by the camera height (%s): scale %.3f-%.3f", hs.reason,
+                 hs.scale.min(), hs.scale.max())
 
     def _self_calibrating(self, K: Intrinsics, *, outlier_px: float, **kw) -> bundle.BAResult:
         """Full BA with self-calibration. A lens model no lens has is never kept (radial
@@ -606,6 +635,8 @@ class Tracker:
             return
         if len(seg.smap.keyframes) >= 3:
             self.seg = seg
+            if self.cfg.height_scale.enabled:
+                self._level_scale(seg)
             if self.gps is not None:
                 self._put_on_gps(seg)
             self._full(max_iterations=self.b.final_iterations, final=True)
