@@ -5,6 +5,10 @@ dense_within_10cm: the dense cloud is mapped into the truth's local frame by the
 Sim3 that aligns the estimated camera centres to the truth trajectory (the same
 alignment as the ATE), then the distance of a random subsample of points to the
 truth mesh (truth/mesh.ply, local frame of truth/frame.json) is measured.
+dense_within_10cm_local: the same points, each mapped by the Sim3 of the cameras
+within LOCAL_WINDOW_M of path around its own keyframe instead: the depth maps'
+accuracy without the trajectory's heading drift (not an issue metric: a diagnostic,
+since on a 1 km drive without loop closure the whole-drive Sim3 leaves metres).
 """
 from __future__ import annotations
 
@@ -14,19 +18,52 @@ import time
 import numpy as np
 
 DENSE_SAMPLE = 20000
+LOCAL_WINDOW_M = 50.0
 
 
-def trajectory_alignment(ws):
+def _centres(ws):
+    """Associated (times, estimated centres, truth centres) of the ground trajectory."""
     from crossview.evaluation.stage import _associate
-    from crossview.geometry.transforms import umeyama
     from crossview.io.trajectory import read_tum
 
     t_ref, P_ref = read_tum(ws.truth("trajectory.tum"))
     t_est, P_est = read_tum(ws.ground("trajectory.tum"))
     i, j = _associate(t_est, t_ref)
-    if len(i) < 3:
+    return (np.asarray(t_est)[i], np.array([P_est[k].t for k in i]).reshape(-1, 3),
+            np.array([P_ref[k].t for k in j]).reshape(-1, 3))
+
+
+def trajectory_alignment(ws):
+    from crossview.geometry.transforms import umeyama
+
+    _, est, ref = _centres(ws)
+    if len(est) < 3:
         return None
-    return umeyama(np.array([P_est[k].t for k in i]), np.array([P_ref[k].t for k in j]))
+    return umeyama(est, ref)
+
+
+def _local_alignment(ws, cloud, pick: np.ndarray) -> np.ndarray | None:
+    """The picked points mapped into the truth frame, each by the Sim3 of the cameras
+    within LOCAL_WINDOW_M of path around its own keyframe (first visibility id)."""
+    from crossview.geometry.transforms import umeyama
+
+    t, est, ref = _centres(ws)
+    if len(est) < 3 or cloud.visibility is None:
+        return None
+    arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(ref, axis=0), axis=1))]
+    rows = np.loadtxt(ws.ground("frames.csv"), delimiter=",", skiprows=1, usecols=(0, 1), ndmin=2)
+    vis = cloud.visibility
+    own = vis.ids[vis.offsets[pick]].astype(np.int64) - 1              # video frame index
+    t_own = np.interp(own, rows[:, 0], rows[:, 1])
+    at = np.searchsorted(t, t_own - 1e-6).clip(0, len(t) - 1)
+    s_pt = arc[at]
+    out = np.full((len(pick), 3), np.nan)
+    for c in np.arange(0.0, arc[-1] + LOCAL_WINDOW_M, LOCAL_WINDOW_M / 2):
+        cams = np.abs(arc - c) <= LOCAL_WINDOW_M / 2
+        sel = np.abs(s_pt - c) <= LOCAL_WINDOW_M / 4
+        if cams.sum() >= 3 and sel.any():
+            out[sel] = umeyama(est[cams], ref[cams]).apply(cloud.xyz[pick[sel]])
+    return out
 
 
 def dense_accuracy(ws, tol_m: float = 0.1, seed: int = 0) -> dict:
@@ -51,7 +88,14 @@ def dense_accuracy(ws, tol_m: float = 0.1, seed: int = 0) -> dict:
     v = tm.vertices[tm.faces]
     near = ((v.max(1) >= lo) & (v.min(1) <= hi)).all(1)
     d = _distance_to_faces(tm.vertices, tm.faces[near], pts)
-    return {"ground.dense_within_10cm": float(np.mean(d <= tol_m)), "ground.dense_median_err_m": float(np.median(d))}
+    out = {"ground.dense_within_10cm": float(np.mean(d <= tol_m)), "ground.dense_median_err_m": float(np.median(d))}
+    loc = _local_alignment(ws, cloud, pick)
+    if loc is not None and np.isfinite(loc).all(1).any():
+        loc = loc[np.isfinite(loc).all(1)]
+        dl = _distance_to_faces(tm.vertices, tm.faces[near], loc)
+        out.update({"ground.dense_within_10cm_local": float(np.mean(dl <= tol_m)),
+                    "ground.dense_median_err_local_m": float(np.median(dl))})
+    return out
 
 
 def _distance_to_faces(V: np.ndarray, F: np.ndarray, pts: np.ndarray, k: int = 12) -> np.ndarray:
