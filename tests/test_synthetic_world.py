@@ -167,6 +167,9 @@ def test_demo_runs_what_exists_and_names_the_rest(synth_ws):
     # ground ATE on this city: 0.28 % with the GPS prior, 0.29 % without (0.43-0.71 % while
     # the video still differed between generations); it was 22 % before the self-calibration guard
     assert m["ground"]["ate_pct"] < 2.0 and m["ground"]["frames_registered"] >= 0.95 * m["ground"]["frames"]
+    # the vehicle camera's height levels the scale drift of the (one) segment
+    hs = json.loads((root / "ground" / "report.json").read_text())["extra"]["height_scale"]
+    assert hs and hs[0]["ok"] and hs[0]["keyframes_with_plane"] > 0.9 * hs[0]["keyframes"]
     assert m["registration"]["rmse_in_dsm_frame_m"] < 6.0
     assert m["mesh"]["fscore_in_dsm_frame"] > 0.3
     assert m["texture"]["textured_face_ratio"] > 0.9

@@ -16,6 +16,9 @@ triangulated against earlier keyframes (`triangulation_keyframes`, the widest
 baseline first), weak points culled, then a local BA
 runs, and every `full_every` keyframes (once the map has grown by `full_growth`
 since the last) a full one, both self-calibrating.
+closing a segment: its scale drift is levelled by the camera height
+(`height_scale`), it is put on the GPS track when there is one (`gps_prior`), and
+the final BA holds its keyframes to where those put them.
 """
 from __future__ import annotations
 
