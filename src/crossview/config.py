@@ -107,9 +107,9 @@ class DenseGroundConfig(_Section):
     max_image_size: int = Field(960, ge=64)
     consistency_views: int = Field(2, ge=1, description="views that must agree for a depth to be kept")
     consistency_rel_depth: float = Field(0.01, gt=0, lt=1)
-    max_depth_m: float | None = Field(12.0, gt=0, description="dense points farther than this from their "
+    max_depth_m: float | None = Field(None, gt=0, description="dense points farther than this from their "
                                       "keyframe are dropped, when the ground frame is metric (camera height or "
-                                      "GPS); null: none")
+                                      "GPS); null: none (the façades the registration needs are the far points)")
     downscale: int | None = Field(None, ge=1, le=8, description="depth maps on images reduced by this factor; "
                                   "default: the largest that keeps min_depth_image_px on the long side")
     min_depth_image_px: int = Field(480, ge=64, description="long side of the depth maps when downscale is unset")
