@@ -96,7 +96,7 @@ def keyframe_heights(poses: list[SE3], points_of_kf: list[np.ndarray], seed: int
     out = np.full(len(poses), np.nan)
     for k, (P, X) in enumerate(zip(poses, points_of_kf)):
         if len(X):
-            out[k] = road_height(X @ P.R.T + P.t, rng)[0]
+            out[k] = road_height(P.apply(X), rng)[0]
     return out
 
 
