@@ -105,3 +105,32 @@ def test_remove_outliers_drops_exactly_the_bad_observations_of_each_keyframe():
             assert not smap.alive[p]
         else:
             assert smap.obs[p] == expect
+
+
+def test_a_problem_solved_in_another_process_lands_bit_identical():
+    """The tracker solves local BAs in a worker process: the problem must travel as
+    plain arrays and its solution land exactly as an inline solve's, or runs would not
+    be reproducible (the tracking amplifies the last bits)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    rng = np.random.default_rng(4)
+    pts, poses = scene(rng, n_cams=8)
+    smap = build_map(K_TRUE, pts, poses, rng, noise=0.2)
+    smap.keyframes[7].pose = SE3(poses[7].R, poses[7].t + np.array([0.05, -0.03, 0.04]))
+    inline, remote = (build_map(K_TRUE, pts, poses, np.random.default_rng(4), noise=0.2) for _ in range(2))
+    for m in (inline, remote):
+        m.keyframes[7].pose = smap.keyframes[7].pose
+    kw = dict(refine_focal=False, refine_pp=False, refine_dist=False, outlier_px=2.0)
+    p_in, p_re = (bundle.prepare(m, K_TRUE, [5, 6, 7], **kw) for m in (inline, remote))
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        sol_re = pool.submit(bundle.solve, p_re).result()
+    r_in = bundle.apply(inline, p_in, bundle.solve(p_in))
+    r_re = bundle.apply(remote, p_re, sol_re)
+    assert r_in == r_re and r_in.observations > 0
+    assert np.array_equal(inline.xyz[:inline.n], remote.xyz[:remote.n])
+    for a, b in zip(inline.keyframes, remote.keyframes):
+        assert np.array_equal(a.pose.R, b.pose.R) and np.array_equal(a.pose.t, b.pose.t)
+    assert np.linalg.norm(remote.keyframes[7].pose.t - poses[7].t) < 0.02
+    # the map outside the window is untouched, and nothing is read back from it
+    assert np.array_equal(remote.keyframes[0].pose.t, poses[0].t)

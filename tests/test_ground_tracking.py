@@ -74,6 +74,22 @@ def test_tracker_registers_every_frame(corridor):
     assert tr.stats["flow_refined"] > 20 * N          # the flow refinement is on the tracked matches
 
 
+def test_background_local_ba_is_reproducible(corridor):
+    """The local BAs solve in a worker process and land at the next keyframe, never
+    when they happen to finish: two runs give the same poses to the last bit."""
+    imgs, poses = corridor
+    runs = []
+    for _ in range(2):
+        tr = Tracker(K_SCENE, _cfg().ground)
+        assert tr.b.local_in_background
+        for i, im in enumerate(imgs):
+            tr.feed(i, i / 30, cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), im)
+        segs = tr.finish()
+        runs.append(np.array([p.pose.t for p in segment_poses(segs[0], tr.K)]))
+        assert tr.stats["local_ba"] > 0 and "local_ba_wait_s" in tr.stats
+    assert np.array_equal(runs[0], runs[1])
+
+
 def _ws(tmp_path, imgs) -> Workspace:
     ws = Workspace(tmp_path / "ws")
     ws.ground_inputs.mkdir(parents=True)
@@ -171,6 +187,7 @@ def test_tracking_continues_through_a_ba_that_moves_the_map(corridor):
     def moving_bundle(k):
         plain_bundle(k)
         if k == 4:                  # world_new = T(world_old): the same map, another frame
+            tr._join_bundle()       # as a full BA does: it never runs beside a local one
             smap = tr.seg.smap
             for kf in smap.keyframes:
                 kf.pose = kf.pose.compose(T.inverse())

@@ -98,6 +98,10 @@ class BundleConfig(_Section):
     focal_min_rotation_deg: float = Field(15.0, ge=0, description="focal is refined once the keyframes' "
                                           "viewing directions span this much (forward motion alone cannot fix it)")
     local_iterations: int = Field(10, ge=1)
+    local_in_background: bool = Field(True, description="the local BA of a keyframe is solved in a thread "
+                                      "while the next frames are tracked, and applied at the next keyframe "
+                                      "(ORB-SLAM's local mapping; the join point is fixed, so runs stay "
+                                      "reproducible)")
     full_iterations: int = Field(20, ge=1)
     final_iterations: int = Field(50, ge=1, description="the full BA closing a segment")
 

@@ -23,6 +23,9 @@ the final BA holds its keyframes to where those put them.
 from __future__ import annotations
 
 import logging
+from time import perf_counter
+import multiprocessing
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -103,12 +106,15 @@ class Tracker:
         self.prev_obs_for_track: _Obs | None = None
         self.flow_from: tuple | None = None    # (segment, frame, gray, {pid: px}) of the last tracked frame
         self.stats = {"fallbacks": 0, "local_ba": 0, "full_ba": 0, "lost": 0, "sharp_turns": 0}
+        self._ba_pool: ProcessPoolExecutor | None = None
+        self._ba_pending: tuple[bundle.Problem, Future] | None = None   # the local BA solving in the background
 
     # -- public ---------------------------------------------------------------------
     # -- bridging a loss (a sharp turn: rotation without parallax) ------------------------
     def _start_bridge(self) -> None:
         """Dead reckoning from the last keyframe: the frame-to-frame rotation is still
         measurable without a map, the car keeps its speed in its own frame."""
+        self._join_bundle()
         seg = self.seg
         if seg is None or len(self.last) < 2 or len(seg.smap.keyframes) < 2:
             self.bridge = None
@@ -181,6 +187,9 @@ class Tracker:
     def finish(self) -> list[Segment]:
         if self.seg is not None:
             self._close_segment()
+        if self._ba_pool is not None:
+            self._ba_pool.shutdown()
+            self._ba_pool = None
         return self.segments
 
     @property
@@ -335,6 +344,12 @@ class Tracker:
                    or self.since_kf >= self.cfg.keyframe_max_gap)
         f_prev, p_prev = self.last[-1]
         if need_kf and self.since_kf >= self.cfg.keyframe_min_gap or fallback:
+            if self._join_bundle():
+                # the last keyframes' BA landed: this frame was posed on the map before it
+                moved, inl = twoview.refine_pose(self.K, smap.xyz[pids], obs.kp[rows], pose, self.thr * 2)
+                if inl.sum() >= max(15, self.cfg.min_tracked // 3):
+                    p_prev = p_prev.compose(pose.inverse()).compose(moved)
+                    pose = moved
             k = self._new_kf(obs, pose)
             smap.add_observations(k, pids, rows)
             self._triangulate(k)
@@ -508,12 +523,36 @@ class Tracker:
             self.kfs_since_full = 0
         else:
             local = b.local_intrinsics and nk >= 10
-            bundle.adjust(smap, self.K, list(range(max(0, nk - b.local_window), nk)),
-                          refine_focal=local and b.refine_focal and self._focal_observable(),
-                          refine_pp=False, refine_dist=local and b.refine_distortion, loss=b.loss,
-                          loss_scale_px=b.loss_scale_px, max_iterations=b.local_iterations,
-                          outlier_px=2 * self.thr)
+            problem = bundle.prepare(smap, self.K, list(range(max(0, nk - b.local_window), nk)),
+                                     refine_focal=local and b.refine_focal and self._focal_observable(),
+                                     refine_pp=False, refine_dist=local and b.refine_distortion, loss=b.loss,
+                                     loss_scale_px=b.loss_scale_px, max_iterations=b.local_iterations,
+                                     outlier_px=2 * self.thr)
             self.stats["local_ba"] += 1
+            if problem is None:
+                return
+            if b.local_in_background:
+                if self._ba_pool is None:
+                    # a process, not a thread: pycolmap's solve takes the GIL back often
+                    # enough that a thread halved the tracking's speed; spawned, as the
+                    # parent has threads (the memory monitor, Dask)
+                    self._ba_pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+                self._ba_pending = (problem, self._ba_pool.submit(bundle.solve, problem))
+            else:
+                bundle.apply(smap, problem, bundle.solve(problem))
+
+    def _join_bundle(self) -> bool:
+        """Apply the local BA solving in the background, if any (at fixed points of the
+        run: the next keyframe, a full BA, the close of a segment)."""
+        pending, self._ba_pending = self._ba_pending, None
+        if pending is None:
+            return False
+        problem, fut = pending
+        t = perf_counter()
+        solution = fut.result()
+        self.stats["local_ba_wait_s"] = round(self.stats.get("local_ba_wait_s", 0.0) + perf_counter() - t, 3)
+        bundle.apply(self.seg.smap, problem, solution)
+        return True
 
     def _focal_observable(self) -> bool:
         """Under forward translation the focal trades against the points' lateral
@@ -529,6 +568,7 @@ class Tracker:
         """Full BA. The principal point trades against the rotations under forward
         motion, so it is refined only by the final BA, which also frees p1 p2 (OPENCV);
         that result is kept only if fx and fy stay together, else the RADIAL one."""
+        self._join_bundle()
         b = self.b
         smap = self.seg.smap
         nk = len(smap.keyframes)
@@ -631,6 +671,7 @@ class Tracker:
                                           np.zeros((0, 2)) if px is None else px, is_kf))
 
     def _close_segment(self) -> None:
+        self._join_bundle()
         seg = self.seg
         self.seg, self.ref, self.pending, self.last, self.steps = None, None, [], [], []
         self.flow_from = None

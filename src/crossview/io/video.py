@@ -72,7 +72,10 @@ def iter_video_frames(path: str | Path, stride: int = 1, max_frames: int | None 
     container = _open(path)
     try:
         stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
+        # decoded inline: FFmpeg's frame threads saved 0.3 ms of 1.4 per 512x320 frame, but
+        # next to a busy thread (the tracker's background BA) the caller waited 34 ms per
+        # frame for them
+        stream.codec_context.thread_count = 1
         fps = float(stream.average_rate or stream.guessed_rate or 30.0)
         kept = 0
         try:
