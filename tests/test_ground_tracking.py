@@ -80,8 +80,8 @@ def test_background_local_ba_is_reproducible(corridor):
     imgs, poses = corridor
     runs = []
     for _ in range(2):
-        tr = Tracker(K_SCENE, _cfg().ground)
-        assert tr.b.local_in_background
+        g = _cfg().ground
+        tr = Tracker(K_SCENE, g.model_copy(update={"bundle": g.bundle.model_copy(update={"local_in_background": True})}))
         for i, im in enumerate(imgs):
             tr.feed(i, i / 30, cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), im)
         segs = tr.finish()

@@ -98,10 +98,11 @@ class BundleConfig(_Section):
     focal_min_rotation_deg: float = Field(15.0, ge=0, description="focal is refined once the keyframes' "
                                           "viewing directions span this much (forward motion alone cannot fix it)")
     local_iterations: int = Field(10, ge=1)
-    local_in_background: bool = Field(True, description="the local BA of a keyframe is solved in a thread "
-                                      "while the next frames are tracked, and applied at the next keyframe "
-                                      "(ORB-SLAM's local mapping; the join point is fixed, so runs stay "
-                                      "reproducible)")
+    local_in_background: bool = Field(False, description="solve each keyframe's local BA in a worker "
+                                      "process while the next frames are tracked, and apply it at the next "
+                                      "keyframe (ORB-SLAM's local mapping; reproducible, the join point is "
+                                      "fixed): medium tracking 716 -> 397 s, ATE 0.161 -> 0.134 %, but the "
+                                      "focal error 0.89 -> 1.06 % (small 0.63 -> 0.97 %), so off by default")
     full_iterations: int = Field(20, ge=1)
     final_iterations: int = Field(50, ge=1, description="the full BA closing a segment")
 

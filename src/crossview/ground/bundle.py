@@ -1,7 +1,11 @@
 """Bundle adjustment of a segment map with pycolmap (Ceres underneath): a local
 window of keyframes (the keyframes that also see its points held fixed) or the
 whole map, with self-calibration of focal, principal point and k1 k2 p1 p2
-(COLMAP's OPENCV model, one camera) and a robust loss."""
+(COLMAP's OPENCV model, one camera) and a robust loss.
+
+`adjust` = `prepare` (copy the problem out of the map as plain arrays) + `solve`
+(pycolmap, touching nothing else: it may run in a worker process) + `apply` (write
+the solution back, drop the outlying observations)."""
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -533,9 +533,9 @@ class Tracker:
                 return
             if b.local_in_background:
                 if self._ba_pool is None:
-                    # a process, not a thread: pycolmap's solve takes the GIL back often
-                    # enough that a thread halved the tracking's speed; spawned, as the
-                    # parent has threads (the memory monitor, Dask)
+                    # a process, not a thread: pycolmap's solve keeps the GIL on these
+                    # problems, so a thread gained nothing; spawned, as the parent has
+                    # threads (the memory monitor, Dask)
                     self._ba_pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
                 self._ba_pending = (problem, self._ba_pool.submit(bundle.solve, problem))
             else:
