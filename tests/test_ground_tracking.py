@@ -74,19 +74,27 @@ def test_tracker_registers_every_frame(corridor):
     assert tr.stats["flow_refined"] > 20 * N          # the flow refinement is on the tracked matches
 
 
-def test_background_local_ba_is_reproducible(corridor):
-    """The local BAs solve in a worker process and land at the next keyframe, never
-    when they happen to finish: two runs give the same poses to the last bit."""
+@pytest.mark.parametrize("join", [None, 2])
+def test_background_local_ba_is_reproducible(corridor, join):
+    """The local BAs solve in a worker process and land at a fixed frame (the next
+    keyframe, or `join` frames after theirs), never when they happen to finish: two
+    runs give the same poses to the last bit, and they are as good as inline."""
     imgs, poses = corridor
     runs = []
     for _ in range(2):
         g = _cfg().ground
-        tr = Tracker(K_SCENE, g.model_copy(update={"bundle": g.bundle.model_copy(update={"local_in_background": True})}))
+        b = g.bundle.model_copy(update={"local_in_background": True, "local_join_frames": join})
+        tr = Tracker(K_SCENE, g.model_copy(update={"bundle": b}))
         for i, im in enumerate(imgs):
             tr.feed(i, i / 30, cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), im)
         segs = tr.finish()
-        runs.append(np.array([p.pose.t for p in segment_poses(segs[0], tr.K)]))
+        fp = segment_poses(segs[0], tr.K)
+        runs.append(np.array([p.pose.t for p in fp]))
         assert tr.stats["local_ba"] > 0 and "local_ba_wait_s" in tr.stats
+        assert len(segs) == 1 and len(fp) == N
+        c = np.array([p.pose.center for p in fp])
+        ref = np.array([poses[p.frame].center for p in fp])
+        assert ate(c, ref)["rmse_m"] < 0.03 * np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()
     assert np.array_equal(runs[0], runs[1])
 
 

@@ -103,6 +103,8 @@ class BundleConfig(_Section):
                                       "keyframe (ORB-SLAM's local mapping; reproducible, the join point is "
                                       "fixed): medium tracking 716 -> 397 s, ATE 0.161 -> 0.134 %, but the "
                                       "focal error 0.89 -> 1.06 % (small 0.63 -> 0.97 %), so off by default")
+    local_join_frames: int | None = Field(None, ge=1, description="with local_in_background: apply the BA "
+                                          "this many frames after its keyframe (None: at the next keyframe)")
     full_iterations: int = Field(20, ge=1)
     final_iterations: int = Field(50, ge=1, description="the full BA closing a segment")
 

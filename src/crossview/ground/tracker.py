@@ -368,6 +368,16 @@ class Tracker:
         else:
             self._record(obs, pose, len(smap.keyframes) - 1, False, pids, obs.kp[rows])
             status = "tracked"
+            join = self.b.local_join_frames
+            if join and self._ba_pending is not None and self.since_kf >= join:
+                # land the background BA a fixed number of frames after its keyframe: the
+                # frames after it track on the refined map, as inline, and the tracking
+                # state moves with the keyframe they hang on
+                kf = smap.keyframes[-1]
+                before = kf.pose
+                self._join_bundle()
+                moved = before.inverse().compose(kf.pose)
+                p_prev, pose = p_prev.compose(moved), pose.compose(moved)
         self.steps = (self.steps + [np.linalg.norm(pose.center - p_prev.center) / max(1, obs.frame - f_prev)])[-PLAUSIBLE_STEPS:]
         self.last = [(f_prev, p_prev), (obs.frame, pose)]
         return status
