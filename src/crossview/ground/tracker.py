@@ -23,10 +23,10 @@ the final BA holds its keyframes to where those put them.
 from __future__ import annotations
 
 import logging
-from time import perf_counter
 import multiprocessing
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
+from time import perf_counter
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -553,7 +553,8 @@ class Tracker:
 
     def _join_bundle(self) -> bool:
         """Apply the local BA solving in the background, if any (at fixed points of the
-        run: the next keyframe, a full BA, the close of a segment)."""
+        run: `local_join_frames` after its keyframe or the next keyframe, a full BA, the
+        close of a segment)."""
         pending, self._ba_pending = self._ba_pending, None
         if pending is None:
             return False
