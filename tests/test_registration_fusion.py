@@ -99,3 +99,22 @@ def test_free_space_carving_lowers_a_fattened_edge_and_spares_the_roof():
     in_strip = (s[:, 0] > 21) & (s[:, 0] < 28.5) & (s[:, 1] > 10) & (s[:, 1] < 40)
     assert np.mean(s[in_strip, 2] < 8.5) > 0.9
     assert np.all(s[s[:, 0] > 30.25, 2] == 12.0)
+
+
+def test_ground_points_in_the_space_the_satellite_saw_empty_are_found():
+    tf = Affine(0.5, 0, 1000.0, 0, -0.5, 2000.0)
+    dsm = np.zeros((40, 40))
+    dsm[:, 20:30] = 10.0                        # a building, x 1010-1015
+    dsm[30:, :10] = np.nan                      # a hole: no satellite evidence there
+    y = 1990.0
+    pts = np.array([[1005.0, y, 0.3],           # road
+                    [1009.6, y, 6.0],           # façade point 0.4 m off its wall: the roof is within 1 m
+                    [1007.0, y, 6.0],           # 3 m out over the street: the satellite saw that empty
+                    [1012.0, y, 10.8],          # on the roof, within the tolerance
+                    [1012.0, y, 11.5],          # over the roof
+                    [1002.0, 1982.0, 8.0],      # over the hole
+                    [990.0, y, 50.0]])          # off the grid
+    above = fusion.above_satellite_surface(pts, dsm, tf, tolerance_m=1.0, radius_m=1.0)
+    assert above.tolist() == [False, False, True, False, True, False, False]
+    # without a radius the façade point 0.4 m off the wall goes too
+    assert fusion.above_satellite_surface(pts, dsm, tf, tolerance_m=1.0, radius_m=0.0)[1]

@@ -124,6 +124,10 @@ class DenseGroundConfig(_Section):
     planes: int = Field(48, ge=8, le=512, description="plane-sweep depth hypotheses")
     top_k: int = Field(2, ge=1, le=20, description="a pixel's matching score: the mean over its k best "
                        "neighbours (occlusion and leaving the view do not veto it)")
+    sweep: list[Literal["fronto", "ground", "sides"]] = Field(
+        ["fronto"], min_length=1, description="plane families swept: fronto-parallel, the ground, the walls "
+        "along the viewing direction (Gallup et al. 2007)")
+    slanted_planes: int = Field(24, ge=3, le=512, description="planes of each ground / side family")
 
 
 class HeightScaleConfig(_Section):
@@ -227,6 +231,10 @@ class RegistrationConfig(_Section):
     anchor_max_shift_m: float = Field(3.0, gt=0, description="a segment disagreeing more with its neighbours is not an anchor")
     terrain_max_tophat_m: float = Field(1.5, gt=0, description="DSM cells this close to the opened DSM (and off buildings) are terrain")
     fusion_cell_m: float = Field(1.0, gt=0, description="voxel where ground points replace satellite points")
+    ground_max_above_satellite_m: float | None = Field(
+        1.0, ge=0, description="fused.las leaves out the ground points this far above every satellite height "
+        "within ground_above_radius_m (space the satellite saw empty); null keeps them all")
+    ground_above_radius_m: float = Field(1.0, ge=0, description="plan radius of that test (registration error)")
     carve_free_space: bool = Field(False, description="satellite points under which ground camera rays passed "
                                    "are lowered to the lowest such ray (or dropped over ground points); off: "
                                    "with the medium chain's 2.7 m registration error it made the combined DSM "

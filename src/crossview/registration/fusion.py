@@ -8,6 +8,7 @@ cells: a façade under a roof edge must not delete the roof the satellite saw.
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 
 from crossview.io.pointcloud import SOURCE_GROUND, SOURCE_SATELLITE, PointCloud, Visibility
 from crossview.io.raster import cell_index
@@ -42,6 +43,30 @@ def dsm_normals(xyz: np.ndarray, dsm: np.ndarray, transform) -> np.ndarray:
     row = np.clip(row, 0, z.shape[0] - 1)
     n = np.stack([-gx[row, col], -gy[row, col], np.ones(len(xyz))], axis=1)
     return (n / np.linalg.norm(n, axis=1, keepdims=True)).astype(np.float32)
+
+
+def above_satellite_surface(xyz: np.ndarray, dsm: np.ndarray, transform, *, tolerance_m: float,
+                            radius_m: float) -> np.ndarray:
+    """True for the points higher than `tolerance_m` over every satellite height within
+    `radius_m` (plan) of them.
+
+    A satellite looks down through the space above its DSM and sees it empty, and its
+    heights err upwards (edges fattened over the street), seldom downwards; a ground
+    point up there is a misregistered façade point or a matching blunder, and in a
+    first-return model it would raise the surface. The radius is the registration's
+    plan uncertainty: a wall point a little off its wall still has the roof next to it.
+    Points over DSM holes or off the grid have no satellite evidence and are kept."""
+    z = np.asarray(dsm, np.float64)
+    cell = abs(transform.a)
+    r = int(np.ceil(radius_m / cell))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    disk = (xx * xx + yy * yy) * cell * cell <= radius_m * radius_m + 1e-9
+    ceiling = ndimage.maximum_filter(np.where(np.isfinite(z), z, -np.inf), footprint=disk, mode="constant",
+                                     cval=-np.inf).ravel()
+    c = cell_index(xyz, transform, z.shape)
+    lim = np.where(c >= 0, ceiling[np.maximum(c, 0)], np.inf)
+    lim = np.where(np.isfinite(lim), lim, np.inf)
+    return xyz[:, 2] > lim + tolerance_m
 
 
 def fuse(satellite: PointCloud, ground: PointCloud, cell_m: float, carving=None) -> tuple[PointCloud, int, dict]:

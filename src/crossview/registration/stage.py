@@ -398,9 +398,17 @@ def run(ctx) -> None:
             carving = carve.carve(inp.dsm, inp.transform, reg_xyz, cams, margin_m=cfg.carve_margin_m,
                                   tol_m=cfg.carve_tolerance_m, min_rays=cfg.carve_min_rays)
             rep.counts.update(carve_rays=carving.rays, carved_cells=carving.cells)
-        fused, replaced, carved = fusion.fuse(sat, registered, cfg.fusion_cell_m, carving)
+        to_fuse = registered
+        above = 0
+        if cfg.ground_max_above_satellite_m is not None:
+            drop = fusion.above_satellite_surface(reg_xyz, inp.dsm, inp.transform,
+                                                  tolerance_m=cfg.ground_max_above_satellite_m,
+                                                  radius_m=cfg.ground_above_radius_m)
+            above = int(drop.sum())
+            to_fuse = registered.subset(~drop)
+        fused, replaced, carved = fusion.fuse(sat, to_fuse, cfg.fusion_cell_m, carving)
     rep.counts.update(satellite_points_replaced=replaced, fused_points=len(fused), ground_points=len(registered),
-                      **carved)
+                      ground_points_above_satellite=above, **carved)
 
     with rep.phase("write"):
         from crossview.io.trajectory import write_tum
