@@ -57,7 +57,12 @@ class Executor:
                 # Dask makes glibc return freed memory at once (trim threshold 64 KiB); our
                 # tasks allocate and drop large arrays all the time, and that setting turned
                 # a third of their time into page faults.
-                dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": 1 << 28})
+                # Setting that threshold also freezes glibc's mmap threshold at 128 KiB (any of
+                # these settings turns its dynamic adjustment off), so every image-sized array
+                # came fresh from mmap and was faulted in page by page: a 512 x 320 plane-sweep
+                # depth map took 1.5 s instead of 0.4 s. Arrays under 32 MiB come from the heap.
+                dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": 1 << 28,
+                                 "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": 1 << 25})
                 self._cluster = LocalCluster(
                     n_workers=self.cfg.n_workers,
                     threads_per_worker=self.cfg.threads_per_worker,
