@@ -295,6 +295,37 @@ def test_flow_extension_makes_tracks_longer(corridor):
     assert mean_track(True) > 1.2 * mean_track(False)
 
 
+def test_ground_and_side_plane_families_fit_the_corridor_better(corridor):
+    """Sweeping the floor's and the walls' planes as well as fronto-parallel ones
+    (Gallup et al. 2007) puts the corridor's slanted surfaces closer to the truth; the
+    families found from the sparse points are the floor (camera down) and the walls."""
+    from crossview.ground import dense
+
+    imgs, poses = corridor
+    Kn, m1, m2 = dense.undistorter(K_SCENE, 960, 1)
+    g = [cv2.cvtColor(cv2.remap(im, m1, m2, cv2.INTER_LINEAR), cv2.COLOR_BGR2GRAY) for im in imgs[:9]]
+    rng = np.random.default_rng(0)
+    sparse = np.vstack([np.c_[np.full(200, s), rng.uniform(-4, 1.6, 200), rng.uniform(2, 40, 200)] for s in (-4, 4)]
+                       + [np.c_[rng.uniform(-4, 4, 200), np.full(200, 1.6), rng.uniform(2, 40, 200)]])
+    pose = poses[4]
+    fam = dense.plane_families(pose, sparse, pose.R[1], (1.0, 80.0), 64, 32, ["fronto", "ground", "sides"])
+    normals = np.array([f[0] for f in fam])
+    assert len(fam) == 4 and np.allclose(np.abs(normals[1:]) @ np.abs(pose.R[:, 0]), [0, 1, 1], atol=0.05)
+    ground_d = 1 / fam[1][1]
+    assert ground_d.min() < 1.6 < ground_d.max()
+    assert all((1 / f[1]).min() < 4 < (1 / f[1]).max() for f in fam[2:])
+
+    def error(families):
+        r = dense.depth_map({"K": Kn, "image": g[4], "pose": pose, "depth_range": (1.0, 80.0), "families": families,
+                             "nb_images": [g[2], g[6]], "nb_poses": [poses[2], poses[6]]})
+        X, _, _ = dense._backproject(Kn, r["depth"], pose)
+        return np.min(np.abs(np.stack([X[:, 0] + 4, X[:, 0] - 4, X[:, 1] - 1.6, X[:, 1] + 4, X[:, 2] - 80], 1)), 1)
+
+    fronto, every = error(fam[:1]), error(fam)
+    assert len(every) >= len(fronto)
+    assert np.median(every) < 0.9 * np.median(fronto)
+
+
 def test_top_k_neighbours_survive_one_that_cannot_see(corridor):
     """A neighbour that does not see the pixel (here: a blank frame) must not veto
     it: the mean of the two best neighbours keeps the depth, the plain mean loses it."""

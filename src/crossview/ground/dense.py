@@ -55,44 +55,52 @@ def _zncc_stats(img: np.ndarray):
     return mu, np.sqrt(np.maximum(var, 1e-6))
 
 
-def depth_map(task: dict) -> dict:
-    """Plane sweep of one keyframe against its neighbours -> depth (H, W) (NaN: none)."""
-    t0 = time.perf_counter()
-    K: Intrinsics = task["K"]
-    ref = task["image"].astype(np.float32)
-    pose: SE3 = task["pose"]
-    zmin, zmax = task["depth_range"]
-    Kinv = np.linalg.inv(K.K)
-    mu_r, sd_r = _zncc_stats(ref)
-    n_planes = task.get("planes", N_PLANES)
-    inv = np.linspace(1 / zmin, 1 / zmax, n_planes)
+def _sweep(ref, mu_r, sd_r, nbs, K: Intrinsics, pose: SE3, normal, qs, k, nr, zlim):
+    """One plane family n^T X = 1/q (reference camera frame) swept over `qs` against the
+    neighbours -> (score, depth) per pixel, winner-take-all with a parabolic sub-plane
+    refinement; -1 / NaN where no plane of the family is valid."""
     h, w = ref.shape
-    n_nb = len(task["nb_images"])
-    k = min(task.get("top_k", n_nb), n_nb)
-    # the k best scores per plane and pixel, in descending order (ZNCC >= -1)
+    Kinv = np.linalg.inv(K.K)
+    n_planes = len(qs)
     top = np.full((k, n_planes, h, w), -1.0, np.float32)
-    for nb_img, nb_pose in zip(task["nb_images"], task["nb_poses"]):
-        nb = nb_img.astype(np.float32)
+    # the depth of each pixel's ray on each plane must lie in front of the camera and in range
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zz = 1.0 / (np.asarray(qs, np.float64)[:, None, None] * nr[None])
+    valid = (nr[None] > 1e-6) & (zz >= zlim[0] * (1 - 1e-6)) & (zz <= zlim[1] * (1 + 1e-6))
+    # each plane is matched only over the box of the pixels it is valid for (a side wall's
+    # planes cover one side of the image, the ground's the lower part), padded by the
+    # window so that the box's edge does not change the kept pixels' scores
+    rows_any, cols_any = valid.any(axis=2), valid.any(axis=1)
+    pad = WIN // 2 + 1
+    for nb_img, nb_pose in nbs:
         rel = nb_pose.compose(pose.inverse())                  # nb_from_ref
-        for d, q in enumerate(inv):
-            # plane z = 1/q in the reference camera: x_nb ~ K (R + t n^T q) K^-1 x_ref
-            H = K.K @ (rel.R + np.outer(rel.t, [0, 0, q])) @ Kinv
+        for d, q in enumerate(qs):
+            rr, cc = np.flatnonzero(rows_any[d]), np.flatnonzero(cols_any[d])
+            if not len(rr):
+                continue
+            r0, r1 = max(0, rr[0] - pad), min(h, rr[-1] + pad + 1)
+            c0, c1 = max(0, cc[0] - pad), min(w, cc[-1] + pad + 1)
+            box = (slice(r0, r1), slice(c0, c1))
+            # plane n^T X = 1/q in the reference camera: x_nb ~ K (R + t q n^T) K^-1 x_ref
+            H = K.K @ (rel.R + np.outer(rel.t, q * np.asarray(normal))) @ Kinv
+            if r0 or c0:
+                H = H @ np.array([[1.0, 0.0, c0], [0.0, 1.0, r0], [0.0, 0.0, 1.0]])
             # NaN must not reach boxFilter (running sums): mark outside pixels with -1
-            warped = cv2.warpPerspective(nb, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            warped = cv2.warpPerspective(nb_img, H, (c1 - c0, r1 - r0),
+                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                          borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
             inside = cv2.erode((warped >= 0).astype(np.uint8), np.ones((WIN, WIN), np.uint8)) > 0
             mu_n, sd_n = _zncc_stats(warped)
-            cross = cv2.boxFilter(ref * warped, -1, (WIN, WIN)) - mu_r * mu_n
-            z = cross / (sd_r * sd_n)
-            z[~inside] = -1.0
-            for slot in top[:, d]:
+            cross = cv2.boxFilter(ref[box] * warped, -1, (WIN, WIN)) - mu_r[box] * mu_n
+            z = cross / (sd_r[box] * sd_n)
+            z[~(inside & valid[d][box])] = -1.0
+            for slot in top[:, d][(slice(None), *box)]:
                 hi = np.maximum(slot, z)
                 z = np.minimum(slot, z)
                 slot[:] = hi
     costs = top.mean(0)
     best = np.argmax(costs, axis=0)
     score = np.take_along_axis(costs, best[None], 0)[0]
-    # parabola through the neighbouring planes for a sub-plane inverse depth
     b0 = np.clip(best - 1, 0, n_planes - 1)
     b2 = np.clip(best + 1, 0, n_planes - 1)
     c0 = np.take_along_axis(costs, b0[None], 0)[0]
@@ -100,12 +108,75 @@ def depth_map(task: dict) -> dict:
     den = c0 - 2 * score + c2
     with np.errstate(divide="ignore", invalid="ignore"):
         off = np.where((np.abs(den) > 1e-6) & (best > 0) & (best < n_planes - 1), 0.5 * (c0 - c2) / den, 0.0)
-    step = inv[1] - inv[0]
-    q = inv[best] + np.clip(off, -0.5, 0.5) * step
-    depth = (1.0 / q).astype(np.float32)
-    ok = (score > MIN_ZNCC) & (sd_r > MIN_STD) & (best > 0) & (best < n_planes - 1)
+        step = qs[1] - qs[0] if n_planes > 1 else 0.0
+        q = np.asarray(qs)[best] + np.clip(off, -0.5, 0.5) * step
+        depth = (1.0 / (q * nr)).astype(np.float32)
+    # a winner on the first or last plane is a bound, not a minimum
+    score = np.where((best > 0) & (best < n_planes - 1) & (score > -1), score, -1.0)
+    return score, depth
+
+
+def depth_map(task: dict) -> dict:
+    """Plane sweep of one keyframe against its neighbours -> depth (H, W) (NaN: none).
+
+    `task["families"]`: (normal, inverse offsets) of each plane family in the reference
+    camera frame; fronto-parallel planes (normal +z, inverse depths over the depth
+    range) when absent. With several families (Gallup et al. 2007: the ground and the
+    walls along the street as well) each pixel takes the best-scoring family."""
+    t0 = time.perf_counter()
+    K: Intrinsics = task["K"]
+    ref = task["image"].astype(np.float32)
+    pose: SE3 = task["pose"]
+    zmin, zmax = task["depth_range"]
+    mu_r, sd_r = _zncc_stats(ref)
+    n_planes = task.get("planes", N_PLANES)
+    families = task.get("families") or [((0.0, 0.0, 1.0), np.linspace(1 / zmin, 1 / zmax, n_planes))]
+    h, w = ref.shape
+    v, u = np.mgrid[0:h, 0:w]
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones((h, w))], axis=-1)
+    nbs = [(img.astype(np.float32), p) for img, p in zip(task["nb_images"], task["nb_poses"])]
+    k = min(task.get("top_k", len(nbs)), len(nbs))
+    score = np.full((h, w), -1.0, np.float32)
+    depth = np.full((h, w), np.nan, np.float32)
+    for normal, qs in families:
+        nr = rays @ np.asarray(normal, np.float64)
+        sc, dp = _sweep(ref, mu_r, sd_r, nbs, K, pose, normal, np.asarray(qs, np.float64), k, nr, (zmin, zmax))
+        better = sc > score
+        score[better] = sc[better]
+        depth[better] = dp[better]
+    ok = (score > MIN_ZNCC) & (sd_r > MIN_STD)
     depth[~ok] = np.nan
     return {"depth": depth, "score": score, "time_s": time.perf_counter() - t0}
+
+
+def plane_families(pose: SE3, Xw: np.ndarray, down_w: np.ndarray, zrange, planes: int, slanted_planes: int,
+                   kinds) -> list:
+    """The plane families of one keyframe: "fronto" (inverse depth over `zrange`),
+    "ground" (normal: the world's down in this camera, offsets: the sparse points
+    below the camera) and "sides" (two families of vertical planes along the viewing
+    direction, left and right, offsets: the points' lateral distances)."""
+    fam = []
+    if "fronto" in kinds:
+        fam.append(((0.0, 0.0, 1.0), np.linspace(1 / zrange[0], 1 / zrange[1], planes)))
+    Xc = pose.apply(Xw)
+    down = pose.R @ (down_w / np.linalg.norm(down_w))
+    if "ground" in kinds:
+        hd = Xc @ down
+        hd = hd[hd > 0]
+        if len(hd) >= 20:
+            lo, hi = np.percentile(hd, 25) * 0.7, np.percentile(hd, 98) * 1.3
+            fam.append((tuple(down), np.linspace(1 / hi, 1 / lo, slanted_planes)))
+    if "sides" in kinds:
+        side = np.array([1.0, 0.0, 0.0]) - down[0] * down
+        side /= np.linalg.norm(side)
+        lat = Xc @ side
+        for sign in (1.0, -1.0):
+            d = lat[lat * sign > 0] * sign
+            if len(d) >= 20:
+                # walls stand beyond the road, cars and kerbs: the far half of the lateral offsets
+                lo, hi = max(np.percentile(d, 25) * 0.7, 1e-3), np.percentile(d, 99) * 1.3
+                fam.append((tuple(sign * side), np.linspace(1 / hi, 1 / lo, slanted_planes)))
+    return fam
 
 
 def _backproject(K: Intrinsics, depth: np.ndarray, pose: SE3, stride: int = 1):
@@ -143,6 +214,8 @@ def reconstruct(smap, K: Intrinsics, images: dict[int, np.ndarray], cfg, executo
     und = {i: cv2.remap(images[smap.keyframes[i].frame], m1, m2, cv2.INTER_LINEAR) for i in kfs}
     gray = {i: cv2.cvtColor(und[i], cv2.COLOR_BGR2GRAY) for i in kfs}
     half = max(1, cfg.neighbours // 2)
+    # a vehicle camera's y axis points down, whatever the slope
+    down_w = np.mean([smap.keyframes[i].pose.R[1] for i in kfs], axis=0)
     tasks, nbs = [], {}
     for n, i in enumerate(kfs):
         cand = [kfs[j] for j in range(max(0, n - half), min(len(kfs), n + half + 1)) if j != n]
@@ -158,7 +231,8 @@ def reconstruct(smap, K: Intrinsics, images: dict[int, np.ndarray], cfg, executo
             continue
         zr = (max(np.percentile(z, 2) * 0.7, 1e-3), np.percentile(z, 95) * 1.5)
         nbs[i] = cand
-        tasks.append({"K": Kn, "image": gray[i], "pose": pose, "depth_range": zr, "planes": cfg.planes,
+        fam = plane_families(pose, smap.xyz[pids], down_w, zr, cfg.planes, cfg.slanted_planes, cfg.sweep)
+        tasks.append({"K": Kn, "image": gray[i], "pose": pose, "depth_range": zr, "families": fam,
                       "top_k": cfg.top_k, "nb_images": [gray[j] for j in cand],
                       "nb_poses": [smap.keyframes[j].pose for j in cand]})
     results = executor.map(depth_map, tasks, desc="dense depth", unit="keyframe")
