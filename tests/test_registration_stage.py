@@ -42,7 +42,7 @@ def test_register_small_end_to_end(small_ws):
     from crossview.registration import bench
 
     rep = _run(small_ws)
-    for name in ("transforms.json", "ground_registered.las", "fused.las", "trajectory_utm.tum",
+    for name in ("transforms.json", "ground_registered.las", "fused.las", "dsm_combined.tif", "trajectory_utm.tum",
                  "trajectory_utm_icp.tum", "cameras", "buildings_over.geojson", "buildings_ground.geojson"):
         assert small_ws.registration(name).exists(), name
     assert rep.counts["segments_matched"] >= 0.7 * rep.counts["segments_total"]
@@ -54,6 +54,17 @@ def test_register_small_end_to_end(small_ws):
     gj = json.loads(small_ws.registration("buildings_over.geojson").read_text())
     lon, lat = np.array(gj["features"][0]["geometry"]["coordinates"][0]).T
     assert -180 <= lon.min() and lon.max() <= 180 and -90 <= lat.min() and lat.max() <= 90
+    # the combined DSM: the satellite DSM's grid, its heights where no ground point landed
+    from crossview.io.raster import highest_per_cell, read_raster
+
+    sat, comb = read_raster(small_ws.satellite("dsm.tif")), read_raster(small_ws.registration("dsm_combined.tif"))
+    assert comb.transform == sat.transform and comb.crs == sat.crs
+    s, c = np.squeeze(sat.data), np.squeeze(comb.data)
+    g = highest_per_cell(fused.xyz[fused.source == SOURCE_GROUND], sat.transform, s.shape)
+    untouched = np.isfinite(s) & ~np.isfinite(g)
+    # (LAS stores millimetres: a few ground points move across a cell edge when read back)
+    assert untouched.mean() > 0.5 and np.mean(np.abs(c[untouched] - s[untouched]) > 1e-3) < 1e-3
+    assert np.isfinite(c[np.isfinite(g)]).all()
     metrics = evaluate_registration(small_ws)
     assert metrics["rmse_m"] < 1.5
     extra = bench.extra(small_ws, None, False)

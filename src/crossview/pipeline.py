@@ -88,7 +88,7 @@ STAGES: dict[str, StageSpec] = {s.name: s for s in (
               lambda ws: [ws.satellite("dsm.tif"), ws.satellite("ortho.tif"), ws.satellite("cloud.las"),
                           ws.ground("dense.las"), ws.ground("sparse"), ws.ground("trajectory.tum")],
               lambda ws: [ws.registration(n) for n in ("transforms.json", "ground_registered.las", "fused.las",
-                                                       "trajectory_utm.tum", "cameras")]),
+                                                       "dsm_combined.tif", "trajectory_utm.tum", "cameras")]),
     StageSpec("mesh", "crossview.mesh.stage", "mesh", 7, ("register",),
               lambda ws: [ws.registration("fused.las"), ws.registration("cameras")],
               lambda ws: [ws.mesh("mesh.ply"), ws.mesh("offset.json")]),

@@ -117,7 +117,7 @@ class Workspace:
     # --- registration ----------------------------------------------------------
     def registration(self, name: str) -> Path:
         """buildings_over.geojson, buildings_ground.geojson, transforms.json,
-        ground_registered.las, cameras/, trajectory_utm.tum, fused.las"""
+        ground_registered.las, cameras/, trajectory_utm.tum, fused.las, dsm_combined.tif"""
         return self.stage_dir("register") / name
 
     # --- mesh / texture / evaluation -----------------------------------------------

@@ -29,7 +29,7 @@ def _dsm_figures(ws: Workspace, metrics: dict) -> list[tuple[str, bytes]]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from crossview.evaluation.stage import _dsm_on_truth_grid, _truth_dsm, highest_per_cell
+    from crossview.evaluation.stage import _dsm_on_truth_grid, _truth_dsm, combined_dsm_on_truth_grid
 
     truth = _truth_dsm(ws)
     if truth is None:
@@ -39,9 +39,7 @@ def _dsm_figures(ws: Workspace, metrics: dict) -> list[tuple[str, bytes]]:
     if ws.satellite("dsm.tif").exists():
         layers["satellite-only"] = _dsm_on_truth_grid(ws.satellite("dsm.tif"), truth)
     if ws.registration("fused.las").exists():
-        from crossview.io.pointcloud import read_las
-
-        layers["combined"] = highest_per_cell(read_las(ws.registration("fused.las")).xyz, truth.transform, truth.shape)
+        layers["combined"] = combined_dsm_on_truth_grid(ws, truth)
     offset = metrics.get("satellite", {}).get("dsm_offset_m")
     if offset is not None:                  # error maps after the metrics' translation alignment
         from crossview.evaluation.stage import shift_reference

@@ -176,18 +176,34 @@ def evaluate_registration(ws: Workspace, satellite_offset_m=None) -> dict:
     return out
 
 
+def combined_dsm_on_truth_grid(ws: Workspace, truth, cloud=None) -> np.ndarray:
+    """The combined DSM (registration/dsm_combined.tif: the fused cloud's first return on
+    the satellite DSM's grid) resampled like the satellite DSM, so the two differ only
+    where ground points changed a cell. Workspaces from before that raster: the fused
+    cloud gridded on the truth grid directly."""
+    from crossview.io.pointcloud import read_las
+    from crossview.io.raster import highest_per_cell
+
+    if ws.registration("dsm_combined.tif").exists():
+        return _dsm_on_truth_grid(ws.registration("dsm_combined.tif"), truth)
+    if cloud is None:
+        cloud = read_las(ws.registration("fused.las"))
+    return highest_per_cell(cloud.xyz, truth.transform, truth.shape)
+
+
 def evaluate_combined(ws: Workspace, truth, satellite_offset_m=None) -> dict:
     """Seed Table 3: the fused cloud's DSM against the satellite-only DSM, on the truth grid,
     over the cells both cover. `satellite_offset_m`: the satellite DSM's alignment, when
     `evaluate_satellite` already found it."""
     from crossview.evaluation.metrics import dsm_errors
     from crossview.io.pointcloud import SOURCE_GROUND, read_las
+    from crossview.io.raster import highest_per_cell
 
     fused = ws.registration("fused.las")
     if truth is None or not fused.exists() or not ws.satellite("dsm.tif").exists():
         return {}
     cloud = read_las(fused)
-    combined = highest_per_cell(cloud.xyz, truth.transform, truth.shape)
+    combined = combined_dsm_on_truth_grid(ws, truth, cloud)
     sat = _dsm_on_truth_grid(ws.satellite("dsm.tif"), truth)
     both = np.isfinite(combined) & np.isfinite(sat)
     # the ground cloud is registered to the satellite DSM, so both carry its absolute
@@ -242,18 +258,6 @@ def _mesh_on_truth_grid(ws: Workspace, truth) -> np.ndarray | None:
         z = RayCaster(m.vertices, m.faces).heights_from_above(np.asarray(x) - origin[0], np.asarray(y) - origin[1])
     z = z + origin[2]
     return np.where(np.isfinite(z), z, np.nan)
-
-
-def highest_per_cell(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray:
-    """Rasterise a cloud (map coordinates) to its highest point per cell: a first-return DSM."""
-    from crossview.io.raster import cell_index
-
-    cell = cell_index(xyz, transform, shape)
-    ok = cell >= 0
-    out = np.full(shape[0] * shape[1], -np.inf)
-    np.maximum.at(out, cell[ok], xyz[ok, 2])
-    out[~np.isfinite(out)] = np.nan
-    return out.reshape(shape)
 
 
 def evaluate_mesh(ws: Workspace, cfg: Config, satellite_offset_m=None) -> dict:

@@ -150,6 +150,16 @@ def cell_index(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray
     return np.where(ok, row * shape[1] + col, -1)
 
 
+def highest_per_cell(xyz: np.ndarray, transform, shape: tuple[int, int]) -> np.ndarray:
+    """Rasterise a cloud (map coordinates) to its highest point per cell: a first-return DSM."""
+    cell = cell_index(xyz, transform, shape)
+    ok = cell >= 0
+    out = np.full(shape[0] * shape[1], -np.inf)
+    np.maximum.at(out, cell[ok], xyz[ok, 2])
+    out[~np.isfinite(out)] = np.nan
+    return out.reshape(shape)
+
+
 def _gtiff_profile(raster: Raster, data: np.ndarray) -> dict:
     rows, cols = raster.shape
     return dict(driver="GTiff", width=cols, height=rows, count=data.shape[0], dtype=data.dtype,

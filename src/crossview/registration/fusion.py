@@ -11,7 +11,7 @@ import numpy as np
 from scipy import ndimage
 
 from crossview.io.pointcloud import SOURCE_GROUND, SOURCE_SATELLITE, PointCloud, Visibility
-from crossview.io.raster import cell_index
+from crossview.io.raster import cell_index, highest_per_cell
 
 
 def _voxel_keys(xyz: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
@@ -111,3 +111,13 @@ def _apply_carving(sat: PointCloud, ground: PointCloud, carving) -> tuple[PointC
     keep = ~out
     moved = PointCloud(xyz, sat.rgb, sat.normals, sat.source, sat.visibility).subset(keep)
     return moved, {"satellite_points_lowered": int(lower.sum()), "satellite_points_carved_out": int(out.sum())}
+
+
+def combined_dsm(dsm: np.ndarray, transform, fused: PointCloud) -> np.ndarray:
+    """The seed's combined DSM on the satellite DSM's grid: in the cells holding a ground
+    point, the fused cloud's highest point (ground points, and the satellite point when
+    no ground point shares its voxel); elsewhere the satellite DSM unchanged (a voxel
+    replacement next door must not open a hole there)."""
+    ground = fused.source == SOURCE_GROUND
+    seen = np.isfinite(highest_per_cell(fused.xyz[ground], transform, dsm.shape))
+    return np.where(seen, highest_per_cell(fused.xyz, transform, dsm.shape), dsm)

@@ -411,12 +411,17 @@ def run(ctx) -> None:
                       ground_points_above_satellite=above, **carved)
 
     with rep.phase("write"):
+        from crossview.io.raster import Raster, write_raster
         from crossview.io.trajectory import write_tum
 
         export.write_cameras(ws.registration("cameras"), inp.model, image_sims,
                              refined.poses if refined.poses is not None else None)
         write_las(ws.registration("ground_registered.las"), registered, crs_wkt=inp.crs_wkt)
         write_las(ws.registration("fused.las"), fused, crs_wkt=inp.crs_wkt)
+        # the seed's combined DSM: the fused cloud's first return on the satellite DSM's grid
+        write_raster(ws.registration("dsm_combined.tif"),
+                     Raster(fusion.combined_dsm(inp.dsm, inp.transform, fused).astype(np.float32),
+                            inp.transform, f"EPSG:{inp.epsg}", float("nan"), ("height",)))
         write_tum(ws.registration("trajectory_utm.tum"), inp.stamps, poses_utm)
         if icp_poses is not None:
             write_tum(ws.registration("trajectory_utm_icp.tum"), inp.stamps, icp_poses)
