@@ -49,10 +49,15 @@ class Executor:
     def client(self):
         """The Dask client, started lazily so stages with one task never pay for a cluster."""
         if self._client is None and not self.is_sync:
+            import dask
             from dask.distributed import Client, LocalCluster
 
+            # Tasks carry their own inputs (a keyframe and its neighbours' images, a tile's
+            # crops) rather than scattered data: a worker that dies takes scattered data
+            # with it, while a self-contained task is simply re-run elsewhere. Dask warns
+            # about such graphs from 10 MB on (the medium drive's dense step sends 51 MB).
+            dask.config.set({"distributed.admin.large-graph-warning-threshold": "2GB"})
             if self.scheduler in (None, "", "local"):
-                import dask
 
                 # Dask makes glibc return freed memory at once (trim threshold 64 KiB); our
                 # tasks allocate and drop large arrays all the time, and that setting turned
