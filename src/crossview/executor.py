@@ -58,7 +58,6 @@ class Executor:
             # about such graphs from 10 MB on (the medium drive's dense step sends 51 MB).
             dask.config.set({"distributed.admin.large-graph-warning-threshold": "2GB"})
             if self.scheduler in (None, "", "local"):
-
                 # Dask makes glibc return freed memory at once (trim threshold 64 KiB); our
                 # tasks allocate and drop large arrays all the time, and that setting turned
                 # a third of their time into page faults.

@@ -65,7 +65,7 @@ def _sweep(ref, mu_r, sd_r, nbs, K: Intrinsics, pose: SE3, normal, qs, k, nr, zl
     top = np.full((k, n_planes, h, w), -1.0, np.float32)
     # the depth of each pixel's ray on each plane must lie in front of the camera and in range
     with np.errstate(divide="ignore", invalid="ignore"):
-        zz = 1.0 / (np.asarray(qs, np.float64)[:, None, None] * nr[None])
+        zz = 1.0 / (qs[:, None, None] * nr[None])
     valid = (nr[None] > 1e-6) & (zz >= zlim[0] * (1 - 1e-6)) & (zz <= zlim[1] * (1 + 1e-6))
     # each plane is matched only over the box of the pixels it is valid for (a side wall's
     # planes cover one side of the image, the ground's the lower part), padded by the
@@ -82,7 +82,7 @@ def _sweep(ref, mu_r, sd_r, nbs, K: Intrinsics, pose: SE3, normal, qs, k, nr, zl
             c0, c1 = max(0, cc[0] - pad), min(w, cc[-1] + pad + 1)
             box = (slice(r0, r1), slice(c0, c1))
             # plane n^T X = 1/q in the reference camera: x_nb ~ K (R + t q n^T) K^-1 x_ref
-            H = K.K @ (rel.R + np.outer(rel.t, q * np.asarray(normal))) @ Kinv
+            H = K.K @ (rel.R + np.outer(rel.t, q * normal)) @ Kinv
             if r0 or c0:
                 H = H @ np.array([[1.0, 0.0, c0], [0.0, 1.0, r0], [0.0, 0.0, 1.0]])
             # NaN must not reach boxFilter (running sums): mark outside pixels with -1
@@ -109,7 +109,7 @@ def _sweep(ref, mu_r, sd_r, nbs, K: Intrinsics, pose: SE3, normal, qs, k, nr, zl
     with np.errstate(divide="ignore", invalid="ignore"):
         off = np.where((np.abs(den) > 1e-6) & (best > 0) & (best < n_planes - 1), 0.5 * (c0 - c2) / den, 0.0)
         step = qs[1] - qs[0] if n_planes > 1 else 0.0
-        q = np.asarray(qs)[best] + np.clip(off, -0.5, 0.5) * step
+        q = qs[best] + np.clip(off, -0.5, 0.5) * step
         depth = (1.0 / (q * nr)).astype(np.float32)
     # a winner on the first or last plane is a bound, not a minimum
     score = np.where((best > 0) & (best < n_planes - 1) & (score > -1), score, -1.0)
@@ -139,8 +139,9 @@ def depth_map(task: dict) -> dict:
     score = np.full((h, w), -1.0, np.float32)
     depth = np.full((h, w), np.nan, np.float32)
     for normal, qs in families:
-        nr = rays @ np.asarray(normal, np.float64)
-        sc, dp = _sweep(ref, mu_r, sd_r, nbs, K, pose, normal, np.asarray(qs, np.float64), k, nr, (zmin, zmax))
+        normal = np.asarray(normal, np.float64)
+        sc, dp = _sweep(ref, mu_r, sd_r, nbs, K, pose, normal, np.asarray(qs, np.float64), k, rays @ normal,
+                        (zmin, zmax))
         better = sc > score
         score[better] = sc[better]
         depth[better] = dp[better]
@@ -158,6 +159,8 @@ def plane_families(pose: SE3, Xw: np.ndarray, down_w: np.ndarray, zrange, planes
     fam = []
     if "fronto" in kinds:
         fam.append(((0.0, 0.0, 1.0), np.linspace(1 / zrange[0], 1 / zrange[1], planes)))
+    if not set(kinds) - {"fronto"}:
+        return fam
     Xc = pose.apply(Xw)
     down = pose.R @ (down_w / np.linalg.norm(down_w))
     if "ground" in kinds:

@@ -64,9 +64,8 @@ def above_satellite_surface(xyz: np.ndarray, dsm: np.ndarray, transform, *, tole
     ceiling = ndimage.maximum_filter(np.where(np.isfinite(z), z, -np.inf), footprint=disk, mode="constant",
                                      cval=-np.inf).ravel()
     c = cell_index(xyz, transform, z.shape)
-    lim = np.where(c >= 0, ceiling[np.maximum(c, 0)], np.inf)
-    lim = np.where(np.isfinite(lim), lim, np.inf)
-    return xyz[:, 2] > lim + tolerance_m
+    lim = np.where(c >= 0, ceiling[np.maximum(c, 0)], -np.inf)
+    return np.isfinite(lim) & (xyz[:, 2] > lim + tolerance_m)
 
 
 def fuse(satellite: PointCloud, ground: PointCloud, cell_m: float, carving=None) -> tuple[PointCloud, int, dict]:
