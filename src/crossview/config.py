@@ -309,6 +309,9 @@ class ExecutorConfig(_Section):
     threads_per_worker: int = Field(1, ge=1, le=64)
     memory_limit: str = "auto"
     retries: int = Field(2, ge=0, le=10, description="re-runs of a task whose worker died")
+    overlap_stages: bool = Field(True, description="`crossview run`: a stage runs beside the next one when "
+                                 "neither needs the other (satellite beside ground: the ground tracking "
+                                 "keeps one core busy and leaves the other idle)")
 
 
 class Config(_Section):

@@ -25,6 +25,9 @@ class Executor:
         self.cfg = cfg or ExecutorConfig()
         self._client = None
         self._cluster = None
+        import threading
+
+        self._start_lock = threading.Lock()     # two overlapping stages must not start two clusters
 
     # -- lifecycle ---------------------------------------------------------
     def __enter__(self) -> "Executor":
@@ -49,43 +52,48 @@ class Executor:
     def client(self):
         """The Dask client, started lazily so stages with one task never pay for a cluster."""
         if self._client is None and not self.is_sync:
-            import dask
-            from dask.distributed import Client, LocalCluster
-
-            # Tasks carry their own inputs (a keyframe and its neighbours' images, a tile's
-            # crops) rather than scattered data: a worker that dies takes scattered data
-            # with it, while a self-contained task is simply re-run elsewhere. Dask warns
-            # about such graphs from 10 MB on (the medium drive's dense step sends 51 MB).
-            dask.config.set({"distributed.admin.large-graph-warning-threshold": "2GB"})
-            if self.scheduler in (None, "", "local"):
-                # Dask makes glibc return freed memory at once (trim threshold 64 KiB); our
-                # tasks allocate and drop large arrays all the time, and that setting turned
-                # a third of their time into page faults.
-                # Setting that threshold also freezes glibc's mmap threshold at 128 KiB (any of
-                # these settings turns its dynamic adjustment off), so every image-sized array
-                # came fresh from mmap and was faulted in page by page: a 512 x 320 plane-sweep
-                # depth map took 1.5 s instead of 0.4 s. Arrays under 32 MiB come from the heap.
-                dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": 1 << 28,
-                                 "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": 1 << 25})
-                self._cluster = LocalCluster(
-                    n_workers=self.cfg.n_workers,
-                    threads_per_worker=self.cfg.threads_per_worker,
-                    memory_limit=self.cfg.memory_limit,
-                    processes=True,
-                    dashboard_address=":0",  # a free port: 8787 may be taken by another cluster
-                    silence_logs=logging.ERROR,
-                )
-                self._client = Client(self._cluster)
-                log.info("local Dask cluster: %d workers", self.cfg.n_workers)
-            else:
-                try:
-                    self._client = Client(self.scheduler, timeout="10s")
-                except (OSError, TimeoutError) as err:
-                    raise InputError(f"cannot reach Dask scheduler ({err.__class__.__name__})",
-                                     self.scheduler) from None
-                log.info("Dask scheduler %s: %d workers", self.scheduler,
-                         len(self._client.scheduler_info().get("workers", {})))
+            with self._start_lock:
+                if self._client is None:
+                    self._start()
         return self._client
+
+    def _start(self) -> None:
+        import dask
+        from dask.distributed import Client, LocalCluster
+
+        # Tasks carry their own inputs (a keyframe and its neighbours' images, a tile's
+        # crops) rather than scattered data: a worker that dies takes scattered data
+        # with it, while a self-contained task is simply re-run elsewhere. Dask warns
+        # about such graphs from 10 MB on (the medium drive's dense step sends 51 MB).
+        dask.config.set({"distributed.admin.large-graph-warning-threshold": "2GB"})
+        if self.scheduler in (None, "", "local"):
+            # Dask makes glibc return freed memory at once (trim threshold 64 KiB); our
+            # tasks allocate and drop large arrays all the time, and that setting turned
+            # a third of their time into page faults.
+            # Setting that threshold also freezes glibc's mmap threshold at 128 KiB (any of
+            # these settings turns its dynamic adjustment off), so every image-sized array
+            # came fresh from mmap and was faulted in page by page: a 512 x 320 plane-sweep
+            # depth map took 1.5 s instead of 0.4 s. Arrays under 32 MiB come from the heap.
+            dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": 1 << 28,
+                             "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": 1 << 25})
+            self._cluster = LocalCluster(
+                n_workers=self.cfg.n_workers,
+                threads_per_worker=self.cfg.threads_per_worker,
+                memory_limit=self.cfg.memory_limit,
+                processes=True,
+                dashboard_address=":0",  # a free port: 8787 may be taken by another cluster
+                silence_logs=logging.ERROR,
+            )
+            self._client = Client(self._cluster)
+            log.info("local Dask cluster: %d workers", self.cfg.n_workers)
+        else:
+            try:
+                self._client = Client(self.scheduler, timeout="10s")
+            except (OSError, TimeoutError) as err:
+                raise InputError(f"cannot reach Dask scheduler ({err.__class__.__name__})",
+                                 self.scheduler) from None
+            log.info("Dask scheduler %s: %d workers", self.scheduler,
+                     len(self._client.scheduler_info().get("workers", {})))
 
     # -- work --------------------------------------------------------------
     def map(self, fn: Callable[..., Any], items: Sequence[Any] | Iterable[Any], *,

@@ -229,38 +229,158 @@ def parse_stage_list(text: str | None) -> list[str]:
     return [n for n in PIPELINE_ORDER if n in names]
 
 
+def _needs(name: str) -> set[str]:
+    """Every stage `name` reads outputs of, directly or through another stage."""
+    out: set[str] = set()
+    todo = list(STAGES[name].depends)
+    while todo:
+        d = todo.pop()
+        if d not in out:
+            out.add(d)
+            todo.extend(STAGES[d].depends)
+    return out
+
+
+def can_overlap(first: str, second: str) -> bool:
+    """Whether `first` may run in the background while `second` runs: neither needs the
+    other, and neither is the evaluation (it reads every stage's report)."""
+    a, b = STAGES[first], STAGES[second]
+    return not (a.reads_truth or b.reads_truth or first in _needs(second) or second in _needs(first))
+
+
+class _Background:
+    """One stage on a thread beside the foreground one. A failure there interrupts
+    the foreground stage, so the run stops at once as it did before the overlap (with
+    keep_going a bad input is only recorded, and nothing is interrupted)."""
+
+    def __init__(self, name: str, attempt: Callable[[], StageOutcome], interrupt: bool):
+        import threading
+
+        self.name = name
+        self.outcome: StageOutcome | None = None
+        self.error: BaseException | None = None
+        self.interrupted = False
+        self._interrupt = interrupt
+        self._lock = threading.Lock()
+        self._foreground = False
+
+        def body():
+            try:
+                self.outcome = attempt()
+            except BaseException as err:        # noqa: BLE001  (re-raised in the main thread)
+                self.error = err
+                with self._lock:
+                    if self._interrupt and self._foreground:
+                        import _thread
+
+                        self.interrupted = True
+                        _thread.interrupt_main()
+
+        # a daemon: Ctrl-C in the foreground ends the process without waiting for it
+        self.thread = threading.Thread(target=body, name=f"stage-{name}", daemon=True)
+        self.thread.start()
+
+    def foreground(self, fn: Callable[[], StageOutcome]) -> StageOutcome:
+        """fn() in the main thread; a failure of this stage meanwhile stops it with its own error."""
+        try:
+            with self._lock:
+                self._foreground = True
+            try:
+                if self.error is not None:      # it failed before this stage began
+                    self.interrupted = True
+                    raise KeyboardInterrupt
+                return fn()
+            finally:
+                # still inside the try: an interrupt tripped before this reset arrives here
+                with self._lock:
+                    self._foreground = False
+        except KeyboardInterrupt:
+            if self.interrupted:
+                self.thread.join()
+                raise self.error from None
+            raise
+        except BaseException:
+            # the foreground failed: this stage is independent and short, it finishes
+            # (its outputs complete), then the foreground's error goes up
+            self.thread.join()
+            raise
+
+    def join(self) -> StageOutcome:
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
+        assert self.outcome is not None
+        return self.outcome
+
+
 def run_pipeline(ws: Workspace, cfg: Config, executor: Executor, stages: list[str], *,
                  force: bool = False, on_stage: Callable[[StageOutcome], None] | None = None,
-                 keep_going: bool = False) -> PipelineResult:
+                 keep_going: bool = False, overlap: bool | None = None) -> PipelineResult:
     """Run the requested stages in order. A re-run upstream stage makes the ones after
     it stale through the mtimes of its outputs, which are their inputs. With
     `keep_going` (the demo), a stage refusing its input is recorded as failed, the
-    stages needing it are blocked, and the others still run."""
+    stages needing it are blocked, and the others still run. With `overlap` (default:
+    `executor.overlap_stages`), a stage that has to run goes to a thread while the next
+    one runs, when neither needs the other; outcomes keep the pipeline's order."""
+    overlap = cfg.executor.overlap_stages if overlap is None else overlap
     result = PipelineResult()
     unavailable: dict[str, str] = {}
-    for name in stages:
+    done: dict[str, StageOutcome] = {}
+
+    def decide(name: str) -> tuple[StageOutcome | None, str | None]:
+        """(outcome, None) when the stage is not to run, else (None, why it runs)."""
         spec = STAGES[name]
         blocker = next((d for d in spec.depends if d in unavailable), None)
         if not spec.built:
-            outcome = StageOutcome(name, "not built", f"issue #{spec.issue}")
-            unavailable[name] = "not built"
-        elif blocker is not None:
-            outcome = StageOutcome(name, "blocked", f"needs {blocker} ({unavailable[blocker]})")
-            unavailable[name] = "blocked"
-        else:
-            reason = "forced" if force else staleness(spec, ws, cfg)
-            if reason is None:
-                outcome = StageOutcome(name, "fresh", "outputs up to date")
-            elif keep_going:
-                try:
-                    outcome = StageOutcome(name, "ran", reason, run_stage(spec, ws, cfg, executor))
-                except InputError as err:
-                    log.error("%s failed: %s", name, err.line())
-                    outcome = StageOutcome(name, "failed", err.line())
-                    unavailable[name] = "failed"
-            else:
-                outcome = StageOutcome(name, "ran", reason, run_stage(spec, ws, cfg, executor))
-        result.outcomes.append(outcome)
+            return StageOutcome(name, "not built", f"issue #{spec.issue}"), None
+        if blocker is not None:
+            return StageOutcome(name, "blocked", f"needs {blocker} ({unavailable[blocker]})"), None
+        reason = "forced" if force else staleness(spec, ws, cfg)
+        if reason is None:
+            return StageOutcome(name, "fresh", "outputs up to date"), None
+        return None, reason
+
+    def attempt(name: str, reason: str) -> StageOutcome:
+        if not keep_going:
+            return StageOutcome(name, "ran", reason, run_stage(STAGES[name], ws, cfg, executor))
+        try:
+            return StageOutcome(name, "ran", reason, run_stage(STAGES[name], ws, cfg, executor))
+        except InputError as err:
+            log.error("%s failed: %s", name, err.line())
+            return StageOutcome(name, "failed", err.line())
+
+    def record(outcome: StageOutcome) -> None:
+        done[outcome.stage] = outcome
+        if outcome.status in ("not built", "blocked", "failed"):
+            unavailable[outcome.stage] = outcome.status
         if on_stage:
             on_stage(outcome)
+
+    background: _Background | None = None
+
+    def join_background() -> None:
+        nonlocal background
+        if background is not None:
+            bg, background = background, None
+            record(bg.join())
+
+    for pos, name in enumerate(stages):
+        if background is not None and not can_overlap(background.name, name):
+            join_background()
+        outcome, reason = decide(name)
+        if outcome is not None:
+            record(outcome)
+            continue
+        nxt = stages[pos + 1] if pos + 1 < len(stages) else None
+        if overlap and background is None and nxt is not None and can_overlap(name, nxt):
+            log.info("%s: running beside %s", name, nxt)
+            background = _Background(name, lambda n=name, r=reason: attempt(n, r), interrupt=not keep_going)
+            continue
+        if background is None:
+            record(attempt(name, reason))
+        else:
+            record(background.foreground(lambda n=name, r=reason: attempt(n, r)))
+            join_background()
+    join_background()
+    result.outcomes = [done[n] for n in stages if n in done]
     return result

@@ -384,9 +384,23 @@ def evaluate_workspace(ws: Workspace, cfg: Config, only: tuple[str, ...] | None 
              ("register", lambda: evaluate_registration(ws, offset())),
              ("mesh", lambda: evaluate_mesh(ws, cfg, offset())),
              ("texture", lambda: evaluate_texture(ws, satellite_offset_m=offset())))
-    for stage, fn in parts:
-        if want(stage):
+    from concurrent.futures import ThreadPoolExecutor
+
+    # The mesh and texture metrics need only the satellite offset and are mostly
+    # ray casting and KD-tree queries, which release the GIL: they run side by side.
+    with ThreadPoolExecutor(2) as pool:
+        pending = {}
+        for stage, fn in parts:
+            if not want(stage):
+                continue
+            if stage in ("mesh", "texture"):
+                pending[stage] = pool.submit(fn)
+                continue
             vals = fn()
+            if vals:
+                metrics[STAGE_GROUPS[stage]] = vals
+        for stage, fut in pending.items():
+            vals = fut.result()
             if vals:
                 metrics[STAGE_GROUPS[stage]] = vals
     if want("register"):

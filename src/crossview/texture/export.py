@@ -37,8 +37,14 @@ class TexturedModel:
     @cached_property
     def page_pngs(self) -> list[bytes]:
         """Each page PNG-encoded once, for the OBJ's files and the GLB alike (17 s of
-        encoding for the medium city's pages when each writer did its own)."""
-        return [_png(img) for img in self.pages]
+        encoding for the medium city's pages when each writer did its own), on two
+        threads: OpenCV's encoder releases the GIL."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        if len(self.pages) < 2:
+            return [_png(img) for img in self.pages]
+        with ThreadPoolExecutor(2) as pool:
+            return list(pool.map(_png, self.pages))
 
 
 def assemble(patches: list[Patch], vertices: np.ndarray, faces: np.ndarray, pages: list[np.ndarray]

@@ -15,6 +15,7 @@ from crossview.geometry.geodesy import LocalFrame
 from crossview.geometry.pinhole import PinholeCamera
 from crossview.io.colmap import read_colmap_model
 from crossview.io.mesh import read_mesh
+from crossview.prefetch import prefetch
 from crossview.texture import export
 from crossview.texture.subdivide import subdivide_long_faces
 from crossview.texture.sources import iter_frames, read_ortho, select_ground_views
@@ -75,15 +76,20 @@ def texture_workspace(ws, params: TextureParams, cfg, rep, log) -> dict:
         ids = first_hits(caster, ortho.view, 1)   # every upsampled pixel: small roof faces
         obs.append(observe(ORTHO_INDEX, ids, ortho8, gradient_magnitude(ortho8), ortho.valid, ortho.view, V, F))
         row = {fi: k + 1 for k, fi in enumerate(gv.frame_index)}
-        for fi, rgb in iter_frames(ws, gv.frame_index):
-            k = row[fi]
-            und = gv.undistort[gv.camera_of[k - 1]]
-            if rgb.shape[:2] != (views[k].height, views[k].width):
-                raise InputError(f"frame {fi} is {rgb.shape[1]}x{rgb.shape[0]}, its camera "
-                                 f"{views[k].width}x{views[k].height}", ws.ground_inputs)
-            img = und(rgb)
+
+        def undistorted():
+            for fi, rgb in iter_frames(ws, gv.frame_index):
+                k = row[fi]
+                if rgb.shape[:2] != (views[k].height, views[k].width):
+                    raise InputError(f"frame {fi} is {rgb.shape[1]}x{rgb.shape[0]}, its camera "
+                                     f"{views[k].width}x{views[k].height}", ws.ground_inputs)
+                yield k, gv.undistort[gv.camera_of[k - 1]](rgb)
+
+        # the next frame is decoded and undistorted while this one is ray cast
+        for k, img in prefetch(undistorted()):
             ids = first_hits(caster, views[k], RAY_STEP)
-            obs.append(observe(k, ids, img, gradient_magnitude(img), und.valid, views[k], V, F))
+            obs.append(observe(k, ids, img, gradient_magnitude(img), gv.undistort[gv.camera_of[k - 1]].valid,
+                               views[k], V, F))
     cand = Candidates.concat(obs)
     if not len(cand):
         raise InputError("no face of the mesh is visible in any view (cameras and mesh in different places?)",
@@ -106,11 +112,16 @@ def texture_workspace(ws, params: TextureParams, cfg, rep, log) -> dict:
             img = np.clip(ortho8.astype(np.float32) * gain + offset, 0, 255).astype(np.uint8)
             yield ORTHO_INDEX, img, img, lambda X: ortho.view.project(X)[0]
         frames = [gv.frame_index[k - 1] for k in sorted(want - {ORTHO_INDEX})]
-        for fi, rgb in iter_frames(ws, frames):
-            k = row[fi]
-            K = gv.undistort[gv.camera_of[k - 1]].intrinsics
-            recorded = PinholeCamera(K, views[k].camera.pose)
-            yield k, gv.undistort[gv.camera_of[k - 1]](rgb), rgb, lambda X, c=recorded: c.project(X)[0]
+
+        def decoded():
+            for fi, rgb in iter_frames(ws, frames):
+                k = row[fi]
+                K = gv.undistort[gv.camera_of[k - 1]].intrinsics
+                recorded = PinholeCamera(K, views[k].camera.pose)
+                rgb = np.ascontiguousarray(rgb)     # sampled once per patch: copied here, off the main thread
+                yield k, gv.undistort[gv.camera_of[k - 1]](rgb), rgb, lambda X, c=recorded: c.project(X)[0]
+
+        yield from prefetch(decoded())
 
     with rep.phase("patches_adjust_atlas"):
         tex = build_texture(V, F, sel, views, images, params)
