@@ -26,6 +26,30 @@ def test_heights_from_above_is_a_first_return_dsm():
     assert z[0] == pytest.approx(20.0) and z[1] == pytest.approx(0.0) and np.isnan(z[2])
 
 
+def test_rays_with_nan_miss_without_visiting_the_scene():
+    # a tiled ground: Embree's cost of a NaN ray grows with the faces it visits
+    g = np.linspace(-50, 50, 101)
+    xx, yy = np.meshgrid(g, g)
+    v = np.c_[xx.ravel(), yy.ravel(), np.zeros(xx.size)]
+    k = (np.arange(100)[:, None] * 101 + np.arange(100)[None, :]).ravel()
+    f = np.r_[np.c_[k, k + 1, k + 102], np.c_[k, k + 102, k + 101]]
+    tower = trimesh.creation.box(extents=(10, 10, 20))
+    tower.apply_translation([0, 0, 10])
+    rc = RayCaster(np.r_[v, tower.vertices], np.r_[f, tower.faces + len(v)])
+    n = 30000
+    o = np.tile([0.0, 0.0, 50.0], (n, 1))
+    d = np.tile([0.0, 0.0, -1.0], (n, 1))
+    o[1::2] = np.nan            # every other ray: a miss upstream, as in a truth disparity map
+    import time
+
+    t = time.perf_counter()
+    h = rc.cast(o, d)
+    occ = rc.occluded(o, d)
+    assert time.perf_counter() - t < 1.0        # Embree alone: about 5 s for the NaN rays
+    assert h.hit[0::2].all() and not h.hit[1::2].any() and np.isnan(h.points[1::2]).all()
+    assert h.points[0, 2] == pytest.approx(20.0) and occ[0::2].all() and not occ[1::2].any()
+
+
 def test_cast_shadow_falls_away_from_the_sun():
     rc = _box_on_ground()
     light = Lighting(sun_direction(45.0, 90.0), 1.0, 0.2)     # sun in the east, 45 deg up

@@ -26,6 +26,13 @@ class Hits:
         return self.tri >= 0
 
 
+def _finite_rows(origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Rows whose origin and direction are finite. Embree misses a NaN ray too, but only
+    after visiting the whole scene: 200x the time of a real ray on the small city's
+    mesh, and the large city's matcher bench spent over 20 min on its missed rays."""
+    return np.flatnonzero(np.isfinite(origins).all(axis=1) & np.isfinite(dirs).all(axis=1))
+
+
 class RayCaster:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
         from embreex import rtcore_scene
@@ -49,9 +56,10 @@ class RayCaster:
         dirs = np.asarray(dirs, np.float64)
         n = len(origins)
         tri = np.full(n, -1, np.int64)
-        for s in range(0, n, CHUNK):
-            e = min(n, s + CHUNK)
-            tri[s:e] = self._scene.run(origins[s:e].astype(np.float32), dirs[s:e].astype(np.float32))
+        rows = _finite_rows(origins, dirs)
+        for s in range(0, len(rows), CHUNK):
+            r = rows[s:s + CHUNK]
+            tri[r] = self._scene.run(origins[r].astype(np.float32), dirs[r].astype(np.float32))
         hit = tri >= 0
         idx = np.flatnonzero(hit)
         nh = self.face_normals[tri[idx]]
@@ -67,11 +75,12 @@ class RayCaster:
     def occluded(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         n = len(origins)
         occ = np.zeros(n, bool)
-        for s in range(0, n, CHUNK):
-            e = min(n, s + CHUNK)
-            r = self._scene.run(np.asarray(origins[s:e], np.float32), np.asarray(dirs[s:e], np.float32),
-                                query="OCCLUDED")
-            occ[s:e] = np.asarray(r) >= 0
+        rows = _finite_rows(origins, dirs)
+        for s in range(0, len(rows), CHUNK):
+            r = rows[s:s + CHUNK]
+            hit = self._scene.run(np.asarray(origins[r], np.float32), np.asarray(dirs[r], np.float32),
+                                  query="OCCLUDED")
+            occ[r] = np.asarray(hit) >= 0
         return occ
 
     def heights_from_above(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
