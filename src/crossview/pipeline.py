@@ -248,10 +248,23 @@ def can_overlap(first: str, second: str) -> bool:
     return not (a.reads_truth or b.reads_truth or first in _needs(second) or second in _needs(first))
 
 
+class _StoppedBeside(Exception):
+    """Raised in the main thread when the stage beside it failed."""
+
+
+def _raise_in(thread_id: int, exc: type[BaseException]) -> None:
+    """Raise `exc` in another thread at its next Python step. Not a simulated SIGINT
+    (`_thread.interrupt_main`): a process started in the background by a shell without
+    job control has SIGINT ignored, and that does nothing there."""
+    import ctypes
+
+    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(thread_id), ctypes.py_object(exc))
+
+
 class _Background:
-    """One stage on a thread beside the foreground one. A failure there interrupts
-    the foreground stage, so the run stops at once as it did before the overlap (with
-    keep_going a bad input is only recorded, and nothing is interrupted)."""
+    """One stage on a thread beside the foreground one. A failure there stops the
+    foreground stage, so the run stops at once as it did before the overlap (with
+    keep_going a bad input is only recorded, and nothing is stopped)."""
 
     def __init__(self, name: str, attempt: Callable[[], StageOutcome], interrupt: bool):
         import threading
@@ -259,10 +272,9 @@ class _Background:
         self.name = name
         self.outcome: StageOutcome | None = None
         self.error: BaseException | None = None
-        self.interrupted = False
         self._interrupt = interrupt
         self._lock = threading.Lock()
-        self._foreground = False
+        self._foreground: int | None = None     # the thread running the foreground stage
 
         def body():
             try:
@@ -270,34 +282,32 @@ class _Background:
             except BaseException as err:        # noqa: BLE001  (re-raised in the main thread)
                 self.error = err
                 with self._lock:
-                    if self._interrupt and self._foreground:
-                        import _thread
-
-                        self.interrupted = True
-                        _thread.interrupt_main()
+                    if self._interrupt and self._foreground is not None:
+                        _raise_in(self._foreground, _StoppedBeside)
 
         # a daemon: Ctrl-C in the foreground ends the process without waiting for it
         self.thread = threading.Thread(target=body, name=f"stage-{name}", daemon=True)
         self.thread.start()
 
     def foreground(self, fn: Callable[[], StageOutcome]) -> StageOutcome:
-        """fn() in the main thread; a failure of this stage meanwhile stops it with its own error."""
+        """fn() in this thread; a failure of the stage beside meanwhile stops it with that error."""
+        import threading
+
         try:
             with self._lock:
-                self._foreground = True
+                self._foreground = threading.get_ident()
             try:
                 if self.error is not None:      # it failed before this stage began
-                    self.interrupted = True
-                    raise KeyboardInterrupt
+                    raise _StoppedBeside
                 return fn()
             finally:
-                # still inside the try: an interrupt tripped before this reset arrives here
+                # still inside the try: a stop raised before this reset arrives here
                 with self._lock:
-                    self._foreground = False
+                    self._foreground = None
+        except _StoppedBeside:
+            self.thread.join()
+            raise self.error from None
         except KeyboardInterrupt:
-            if self.interrupted:
-                self.thread.join()
-                raise self.error from None
             raise
         except BaseException:
             # the foreground failed: this stage is independent and short, it finishes
