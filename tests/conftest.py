@@ -61,6 +61,16 @@ def write_rpc_tiff(path: Path, rpc=None, size=512, bands=1, tags=None, with_rpc=
     return path
 
 
+def install_stage_module(monkeypatch, name: str, fn) -> str:
+    """A throwaway module with `run = fn`, importable for the pipeline as a toy stage."""
+    import types
+
+    mod = types.ModuleType(f"crossview_toy_{name}")
+    mod.run = fn
+    monkeypatch.setitem(sys.modules, mod.__name__, mod)
+    return mod.__name__
+
+
 def run_cli(*args, cwd=None, timeout=300, env=None):
     """The installed console entry point in a subprocess: what a user runs."""
     exe = Path(sys.executable).with_name("crossview")

@@ -1,11 +1,10 @@
 """Resumption, staleness, atomic stage completion and truth isolation, on toy stages
 plugged into the real pipeline machinery."""
 import json
-import sys
 import time
-import types
 
 import pytest
+from conftest import install_stage_module
 
 from crossview import pipeline
 from crossview.config import Config, parse_config
@@ -16,13 +15,6 @@ from crossview.pipeline import StageSpec, parse_stage_list, run_pipeline, stalen
 from crossview.workspace import Workspace
 
 CALLS: list[str] = []
-
-
-def _install(monkeypatch, name, fn):
-    mod = types.ModuleType(f"crossview_toy_{name}")
-    mod.run = fn
-    monkeypatch.setitem(sys.modules, mod.__name__, mod)
-    return mod.__name__
 
 
 @pytest.fixture
@@ -48,9 +40,9 @@ def toy(monkeypatch, tmp_path):
         write_text(ctx.ws.mesh("b.txt"), ctx.ws.satellite("a.txt").read_text() + "+mesh")
 
     specs = {
-        "satellite": StageSpec("satellite", _install(monkeypatch, "sat", sat), "satellite", 4, (),
+        "satellite": StageSpec("satellite", install_stage_module(monkeypatch, "sat", sat), "satellite", 4, (),
                                lambda w: [src], lambda w: [w.satellite("a.txt")]),
-        "mesh": StageSpec("mesh", _install(monkeypatch, "mesh", mesh), "mesh", 7, ("satellite",),
+        "mesh": StageSpec("mesh", install_stage_module(monkeypatch, "mesh", mesh), "mesh", 7, ("satellite",),
                           lambda w: [w.satellite("a.txt")], lambda w: [w.mesh("b.txt")]),
         "texture": StageSpec("texture", "crossview.no_such_stage_package.stage", "texture", 8, ("mesh",),
                              lambda w: [w.mesh("b.txt")], lambda w: [w.texture("model.obj")]),

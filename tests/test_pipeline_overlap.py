@@ -1,12 +1,12 @@
 """`crossview run` runs the satellite stage beside the ground stage (neither needs the
 other); toy stages in the real pipeline machinery check that they really overlap,
 that the stage needing both waits for both, and what a failure on either side does."""
-import sys
 import threading
 import time
 import types
 
 import pytest
+from conftest import install_stage_module
 
 from crossview import pipeline
 from crossview.config import Config
@@ -15,13 +15,6 @@ from crossview.executor import Executor
 from crossview.io.atomic import write_text
 from crossview.pipeline import StageSpec, can_overlap, run_pipeline
 from crossview.workspace import Workspace
-
-
-def _module(monkeypatch, name, fn):
-    mod = types.ModuleType(f"crossview_overlap_toy_{name}")
-    mod.run = fn
-    monkeypatch.setitem(sys.modules, mod.__name__, mod)
-    return mod.__name__
 
 
 @pytest.fixture
@@ -50,15 +43,18 @@ def toy(monkeypatch, tmp_path):
         write_text(ctx.ws.registration("r.txt"), ctx.ws.satellite("s.txt").read_text()
                    + ctx.ws.ground("g.txt").read_text())
 
+    def mod(name, fn):
+        return install_stage_module(monkeypatch, f"overlap_{name}", fn)
+
+    sat_out, ground_out = (lambda w: w.satellite("s.txt")), (lambda w: w.ground("g.txt"))
     specs = {
-        "satellite": StageSpec("satellite", _module(monkeypatch, "sat", stage("satellite", lambda w: w.satellite("s.txt"))),
-                               "satellite", 4, (), lambda w: [src], lambda w: [w.satellite("s.txt")]),
-        "ground": StageSpec("ground", _module(monkeypatch, "ground", stage("ground", lambda w: w.ground("g.txt"))),
-                            "ground", 5, (), lambda w: [src], lambda w: [w.ground("g.txt")]),
-        "register": StageSpec("register", _module(monkeypatch, "reg", register), "registration", 6,
-                              ("satellite", "ground"), lambda w: [w.satellite("s.txt"), w.ground("g.txt")],
-                              lambda w: [w.registration("r.txt")]),
-        "evaluate": StageSpec("evaluate", _module(monkeypatch, "ev", lambda ctx: None), "evaluation", 3, (),
+        "satellite": StageSpec("satellite", mod("sat", stage("satellite", sat_out)), "satellite", 4, (),
+                               lambda w: [src], lambda w: [sat_out(w)]),
+        "ground": StageSpec("ground", mod("ground", stage("ground", ground_out)), "ground", 5, (),
+                            lambda w: [src], lambda w: [ground_out(w)]),
+        "register": StageSpec("register", mod("reg", register), "registration", 6, ("satellite", "ground"),
+                              lambda w: [sat_out(w), ground_out(w)], lambda w: [w.registration("r.txt")]),
+        "evaluate": StageSpec("evaluate", mod("ev", lambda ctx: None), "evaluation", 3, (),
                               lambda w: [], lambda w: [], reads_truth=True),
     }
     monkeypatch.setattr(pipeline, "STAGES", specs)

@@ -8,6 +8,7 @@ debugging, and jobs too small to be worth a cluster).
 from __future__ import annotations
 
 import logging
+import threading
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
 from crossview.config import ExecutorConfig
@@ -25,8 +26,6 @@ class Executor:
         self.cfg = cfg or ExecutorConfig()
         self._client = None
         self._cluster = None
-        import threading
-
         self._start_lock = threading.Lock()     # two overlapping stages must not start two clusters
 
     # -- lifecycle ---------------------------------------------------------

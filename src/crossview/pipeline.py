@@ -351,11 +351,11 @@ def run_pipeline(ws: Workspace, cfg: Config, executor: Executor, stages: list[st
         return None, reason
 
     def attempt(name: str, reason: str) -> StageOutcome:
-        if not keep_going:
-            return StageOutcome(name, "ran", reason, run_stage(STAGES[name], ws, cfg, executor))
         try:
             return StageOutcome(name, "ran", reason, run_stage(STAGES[name], ws, cfg, executor))
         except InputError as err:
+            if not keep_going:
+                raise
             log.error("%s failed: %s", name, err.line())
             return StageOutcome(name, "failed", err.line())
 

@@ -83,13 +83,13 @@ def texture_workspace(ws, params: TextureParams, cfg, rep, log) -> dict:
                 if rgb.shape[:2] != (views[k].height, views[k].width):
                     raise InputError(f"frame {fi} is {rgb.shape[1]}x{rgb.shape[0]}, its camera "
                                      f"{views[k].width}x{views[k].height}", ws.ground_inputs)
-                yield k, gv.undistort[gv.camera_of[k - 1]](rgb)
+                und = gv.undistort[gv.camera_of[k - 1]]
+                yield k, und(rgb), und.valid
 
         # the next frame is decoded and undistorted while this one is ray cast
-        for k, img in prefetch(undistorted()):
+        for k, img, valid in prefetch(undistorted()):
             ids = first_hits(caster, views[k], RAY_STEP)
-            obs.append(observe(k, ids, img, gradient_magnitude(img), gv.undistort[gv.camera_of[k - 1]].valid,
-                               views[k], V, F))
+            obs.append(observe(k, ids, img, gradient_magnitude(img), valid, views[k], V, F))
     cand = Candidates.concat(obs)
     if not len(cand):
         raise InputError("no face of the mesh is visible in any view (cameras and mesh in different places?)",
@@ -116,10 +116,10 @@ def texture_workspace(ws, params: TextureParams, cfg, rep, log) -> dict:
         def decoded():
             for fi, rgb in iter_frames(ws, frames):
                 k = row[fi]
-                K = gv.undistort[gv.camera_of[k - 1]].intrinsics
-                recorded = PinholeCamera(K, views[k].camera.pose)
+                und = gv.undistort[gv.camera_of[k - 1]]
+                recorded = PinholeCamera(und.intrinsics, views[k].camera.pose)
                 rgb = np.ascontiguousarray(rgb)     # sampled once per patch: copied here, off the main thread
-                yield k, gv.undistort[gv.camera_of[k - 1]](rgb), rgb, lambda X, c=recorded: c.project(X)[0]
+                yield k, und(rgb), rgb, lambda X, c=recorded: c.project(X)[0]
 
         yield from prefetch(decoded())
 
