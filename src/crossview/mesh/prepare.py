@@ -32,9 +32,10 @@ class RayPoints:
 
     def subset(self, index: np.ndarray) -> "RayPoints":
         index = np.asarray(index, np.int64)
-        counts = self.n_views[index]
+        # Only the rows taken: the view counts of all points would make tiling O(points x tiles).
+        counts = self.vis_offsets[index + 1] - self.vis_offsets[index]
         offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        starts = np.repeat(self.vis_offsets[:-1][index] - offsets[:-1], counts)
+        starts = np.repeat(self.vis_offsets[index] - offsets[:-1], counts)
         ids = self.vis_ids[starts + np.arange(offsets[-1])]
         return RayPoints(self.xyz[index], self.source[index], offsets, ids, self.vertical[index])
 

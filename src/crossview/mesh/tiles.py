@@ -35,12 +35,16 @@ class TileTask:
     spacing: float
 
 
-def plan_tiles(lo: np.ndarray, hi: np.ndarray, size: float) -> list[Tile]:
-    """Square-ish cores covering [lo, hi] in xy, at most `size` on a side."""
+def _edges(lo: np.ndarray, hi: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
     nx = max(1, int(np.ceil((hi[0] - lo[0]) / size)))
     ny = max(1, int(np.ceil((hi[1] - lo[1]) / size)))
-    xs = np.linspace(lo[0], hi[0], nx + 1)
-    ys = np.linspace(lo[1], hi[1], ny + 1)
+    return np.linspace(lo[0], hi[0], nx + 1), np.linspace(lo[1], hi[1], ny + 1)
+
+
+def plan_tiles(lo: np.ndarray, hi: np.ndarray, size: float) -> list[Tile]:
+    """Square-ish cores covering [lo, hi] in xy, at most `size` on a side."""
+    xs, ys = _edges(lo, hi, size)
+    nx, ny = len(xs) - 1, len(ys) - 1
     tiles = []
     for i in range(nx):
         for j in range(ny):
@@ -58,10 +62,27 @@ def _in_box(xy: np.ndarray, lo, hi, pad: float) -> np.ndarray:
 
 def tile_tasks(points: RayPoints, centres: np.ndarray, params: MeshParams, spacing: float,
                size: float, overlap: float) -> list[TileTask]:
+    """One task per tile with the points of its core plus `overlap`.
+
+    The points are sorted into the core grid once; a tile then tests only the cells
+    its padded box can reach, so planning is linear in the points, not points x tiles.
+    """
     xy = points.xyz[:, :2]
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    xs, ys = _edges(lo, hi, size)
+    nx, ny = len(xs) - 1, len(ys) - 1
+    cx = np.clip(np.searchsorted(xs, xy[:, 0], side="right") - 1, 0, nx - 1)
+    cy = np.clip(np.searchsorted(ys, xy[:, 1], side="right") - 1, 0, ny - 1)
+    order = np.argsort(cx * ny + cy, kind="stable")
+    bounds = np.searchsorted((cx * ny + cy)[order], np.arange(nx * ny + 1))
+    # How many cells the overlap can reach beyond a core (cores are at least `size` / 2 wide).
+    reach = int(np.ceil(overlap / min(np.diff(xs).min(), np.diff(ys).min()))) if overlap > 0 else 0
     tasks = []
-    for t in plan_tiles(xy.min(axis=0), xy.max(axis=0), size):
-        ids = np.flatnonzero(_in_box(xy, t.core_lo, t.core_hi, overlap))
+    for t in plan_tiles(lo, hi, size):
+        i, j = divmod(t.index, ny)
+        near = np.concatenate([order[bounds[a * ny + max(0, j - reach)]:bounds[a * ny + min(ny - 1, j + reach) + 1]]
+                               for a in range(max(0, i - reach), min(nx - 1, i + reach) + 1)])
+        ids = np.sort(near[_in_box(xy[near], t.core_lo, t.core_hi, overlap)])
         if ids.size >= 4:
             tasks.append(TileTask(t, ids, points.subset(ids), centres, params, spacing))
     return tasks

@@ -1,0 +1,54 @@
+"""Tile planning: each tile gets exactly the points of its padded core, in linear time."""
+import time
+
+import numpy as np
+
+from crossview.mesh.prepare import RayPoints
+from crossview.mesh.reconstruct import MeshParams
+from crossview.mesh.tiles import _in_box, plan_tiles, tile_tasks
+
+
+def _points(n, extent, rng):
+    xyz = np.column_stack([rng.uniform(0, extent, n), rng.uniform(0, extent * 0.6, n), rng.uniform(0, 20, n)])
+    counts = rng.integers(0, 3, n)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    ids = rng.integers(0, 50, offsets[-1]).astype(np.int32)
+    return RayPoints(xyz, np.zeros(n, np.uint8), offsets, ids, np.zeros(n, bool))
+
+
+def test_tiles_hold_the_points_of_their_padded_cores_with_their_views():
+    rng = np.random.default_rng(3)
+    pts = _points(20_000, 400.0, rng)
+    size, overlap = 70.0, 25.0
+    tasks = tile_tasks(pts, np.zeros((50, 3)), MeshParams(), 1.0, size, overlap)
+    xy = pts.xyz[:, :2]
+    tiles = plan_tiles(xy.min(axis=0), xy.max(axis=0), size)
+    assert [t.tile for t in tasks] == tiles
+    for task in tasks:
+        expect = np.flatnonzero(_in_box(xy, task.tile.core_lo, task.tile.core_hi, overlap))
+        np.testing.assert_array_equal(task.point_ids, expect)
+        np.testing.assert_array_equal(task.points.xyz, pts.xyz[expect])
+        for k in (0, len(expect) // 2, len(expect) - 1):
+            g = expect[k]
+            np.testing.assert_array_equal(task.points.vis_ids[task.points.vis_offsets[k]:task.points.vis_offsets[k + 1]],
+                                          pts.vis_ids[pts.vis_offsets[g]:pts.vis_offsets[g + 1]])
+    # Every point lies in exactly one core.
+    owned = sum(int(_in_box(xy[t.point_ids], t.tile.core_lo, t.tile.core_hi, 0.0).sum()) for t in tasks)
+    assert owned == len(pts)
+
+
+def test_planning_cost_does_not_grow_with_the_number_of_tiles():
+    rng = np.random.default_rng(4)
+    pts = _points(400_000, 2000.0, rng)
+    params = MeshParams()
+
+    def cost(size):
+        t0 = time.process_time()
+        n = len(tile_tasks(pts, np.zeros((50, 3)), params, 1.0, size, 5.0))
+        return time.process_time() - t0, n
+
+    few, n_few = cost(1000.0)
+    many, n_many = cost(50.0)
+    assert n_many >= 16 * n_few
+    # Scanning every point per tile (the old planner) made the 16x more tiles cost ~10x.
+    assert many < 4 * few + 0.2
