@@ -22,6 +22,9 @@ _KEYS_SCALAR = ("LINE_OFF", "SAMP_OFF", "LAT_OFF", "LONG_OFF", "HEIGHT_OFF",
 _KEYS_COEFF = ("LINE_NUM_COEFF", "LINE_DEN_COEFF", "SAMP_NUM_COEFF", "SAMP_DEN_COEFF")
 
 
+_CHUNK = 1 << 16
+
+
 def _terms(L: np.ndarray, P: np.ndarray, H: np.ndarray) -> np.ndarray:
     """The 20 RPC00B monomials, shape (20, n)."""
     return np.stack([
@@ -117,6 +120,13 @@ class RPCModel:
                 (np.asarray(h, np.float64) - self.height_off) / self.height_scale)
 
     def _raw(self, L, P, H):
+        if L.size > _CHUNK:
+            # The 20 monomials of a whole grid would be 160 bytes per point of temporaries
+            # (5 GB for a 33 M-cell DSM); per chunk they stay in cache. Same values.
+            col, row = np.empty(L.size), np.empty(L.size)
+            for s in range(0, L.size, _CHUNK):
+                col[s:s + _CHUNK], row[s:s + _CHUNK] = self._raw(L[s:s + _CHUNK], P[s:s + _CHUNK], H[s:s + _CHUNK])
+            return col, row
         T = _terms(L, P, H)
         row = self.line_off + self.line_scale * (self.line_num @ T) / (self.line_den @ T)
         col = self.samp_off + self.samp_scale * (self.samp_num @ T) / (self.samp_den @ T)

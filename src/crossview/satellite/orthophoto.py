@@ -81,48 +81,67 @@ def occlusion_mask(dsm: np.ndarray, grid: Grid, rise: np.ndarray, tol_m: float =
     return _occluded(z, step_cols, step_rows, dz, float(np.nanmax(dsm)), tol_m)
 
 
-def cell_pixels(rpc: RPCModel, grid: Grid, dsm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    x, y = grid.cell_centres()
-    lon, lat = utm_to_lonlat(x.ravel(), y.ravel(), grid.epsg)
-    z = np.where(np.isfinite(dsm), dsm, np.nanmedian(dsm)).ravel()
-    c, r = rpc.project(lon, lat, z)
-    return c.reshape(dsm.shape).astype(np.float32), r.reshape(dsm.shape).astype(np.float32)
+_REMAP_WIDTH, _REMAP_ROWS = 4096, 16384
 
 
 def _sample(img: np.ndarray, col: np.ndarray, row: np.ndarray) -> np.ndarray:
+    """Bilinear samples at float32 (col, row) of any shape; NaN outside the image."""
     inside = (col >= 0) & (row >= 0) & (col <= img.shape[1] - 1) & (row <= img.shape[0] - 1)
-    v = cv2.remap(np.asarray(img, np.float32), col, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                  borderValue=np.nan)
+    # remap wants maps under 32767 on a side: the samples go in rows of _REMAP_WIDTH.
+    n = col.size
+    rows = max(1, -(-n // _REMAP_WIDTH))
+    maps = np.full((2, rows * _REMAP_WIDTH), -1.0, np.float32)
+    maps[0, :n], maps[1, :n] = col.ravel(), row.ravel()
+    src = np.asarray(img, np.float32)
+    v = np.concatenate([cv2.remap(src, m[0], m[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                  borderValue=np.nan).ravel()
+                        for m in np.array_split(maps.reshape(2, rows, _REMAP_WIDTH), -(-rows // _REMAP_ROWS), axis=1)])
+    v = v[:n].reshape(col.shape)
     v[~inside] = np.nan
     return v
 
 
 def true_ortho(dsm: np.ndarray, grid: Grid, views: list[OrthoView], order: list[int]
                ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """(PAN ortho float32, MS ortho (bands, H, W) float32 or None, index of the view used, -1 none)."""
-    pan = np.full(dsm.shape, np.nan, np.float32)
+    """(PAN ortho float32, MS ortho (bands, H, W) float32 or None, index of the view used, -1 none).
+
+    Each view projects only the cells still uncoloured that it sees: after the most
+    nadir view that is a small fraction, so the RPC work is about one projection of
+    the grid rather than one per view.
+    """
+    pan = np.full(dsm.size, np.nan, np.float32)
     nb = next((v.ms.shape[0] for v in views if v.ms is not None), 0)
-    ms = np.full((nb, *dsm.shape), np.nan, np.float32) if nb else None
-    used = np.full(dsm.shape, -1, np.int16)
+    ms = np.full((nb, dsm.size), np.nan, np.float32) if nb else None
+    used = np.full(dsm.size, -1, np.int16)
+    z = dsm.ravel()
+    cells = np.flatnonzero(np.isfinite(z))
+    if cells.size == 0:
+        return pan.reshape(dsm.shape), None if ms is None else ms.reshape(nb, *dsm.shape), used.reshape(dsm.shape)
+    x, y = grid.transform * ((cells % grid.width) + 0.5, (cells // grid.width) + 0.5)
+    lon, lat = utm_to_lonlat(np.asarray(x), np.asarray(y), grid.epsg)
+    todo = np.ones(cells.size, bool)
     hmed = float(np.nanmedian(dsm))
     for vi in order:
         v = views[vi]
-        todo = ~np.isfinite(pan) & np.isfinite(dsm)
         if not todo.any():
             break
-        hidden = occlusion_mask(dsm, grid, rise_direction(v.rpc, grid, hmed))
-        col, row = cell_pixels(v.rpc, grid, dsm)
+        hidden = occlusion_mask(dsm, grid, rise_direction(v.rpc, grid, hmed)).ravel()
+        k = np.flatnonzero(todo & ~hidden[cells])
+        c, r = v.rpc.project(lon[k], lat[k], z[cells[k]])
+        col, row = c.astype(np.float32), r.astype(np.float32)
         val = _sample(v.pan, col, row)
-        take = todo & ~hidden & np.isfinite(val)
-        pan[take] = val[take]
-        used[take] = vi
+        ok = np.isfinite(val)
+        k, col, row = k[ok], col[ok], row[ok]
+        pan[cells[k]] = val[ok]
+        used[cells[k]] = vi
+        todo[k] = False
         if ms is not None and v.ms is not None and v.pan_to_ms is not None:
             A = v.pan_to_ms
             mc = (A[0, 0] * col + A[0, 1] * row + A[0, 2]).astype(np.float32)
             mr = (A[1, 0] * col + A[1, 1] * row + A[1, 2]).astype(np.float32)
             for b in range(nb):
-                ms[b][take] = _sample(v.ms[b], mc, mr)[take]
-    return pan, ms, used
+                ms[b, cells[k]] = _sample(v.ms[b], mc, mr)
+    return pan.reshape(dsm.shape), None if ms is None else ms.reshape(nb, *dsm.shape), used.reshape(dsm.shape)
 
 
 def pan_to_ms_affine(pan_rpc: RPCModel, ms_rpc: RPCModel, h: float) -> np.ndarray:
