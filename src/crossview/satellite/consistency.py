@@ -33,7 +33,7 @@ def affine_camera(rpc: RPCModel, grid: Grid, rows: tuple[int, int], cols: tuple[
     r = np.linspace(rows[0], rows[1], 7)
     c = np.linspace(cols[0], cols[1], 7)
     C, R, Hh = np.meshgrid(c, r, np.linspace(h[0], h[1], 5))
-    E, N = grid.transform * (C.ravel(), R.ravel())
+    E, N = grid.transform @ (C.ravel(), R.ravel())
     lon, lat = utm_to_lonlat(np.asarray(E), np.asarray(N), grid.epsg)
     px = np.stack(rpc.project(lon, lat, Hh.ravel()), axis=1)
     A = np.c_[E, N, Hh.ravel(), np.ones(E.size)]
@@ -189,7 +189,7 @@ def reject_inconsistent(stack: np.ndarray, grid: Grid, images: list[np.ndarray],
             cams = [affine_camera(rpc, grid, (r0, r1), (c0, c1), height_range) for rpc in rpcs]
             worst = max(worst, max(c[1] for c in cams))
             P = np.stack([c[0] for c in cams])
-            x0, y0 = t * (c0, r0)
+            x0, y0 = t @ (c0, r0)
             sub = np.ascontiguousarray(stack[:, r0:r1, c0:c1], np.float32)
             sub, dec = _reject(sub, low[r0:r1, c0:c1], high[r0:r1, c0:c1], pack, P, x0, y0,
                                float(t.a), height_sigma_m, patch, min_score, alt_margin)

@@ -39,12 +39,12 @@ class Grid:
         r1 = self.height if r1 is None else r1
         c1 = self.width if c1 is None else c1
         cols, rows = np.meshgrid(np.arange(c0, c1) + 0.5, np.arange(r0, r1) + 0.5)
-        x, y = self.transform * (cols, rows)
+        x, y = self.transform @ (cols, rows)
         return np.asarray(x), np.asarray(y)
 
     def cell_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Integer (row, col) of map points; outside the grid gives -1."""
-        c, r = ~self.transform * (np.asarray(x), np.asarray(y))
+        c, r = ~self.transform @ (np.asarray(x), np.asarray(y))
         c = np.floor(c).astype(np.int64)
         r = np.floor(r).astype(np.int64)
         bad = (c < 0) | (r < 0) | (c >= self.width) | (r >= self.height)
@@ -61,8 +61,8 @@ class Tile:
 
     def bounds(self, grid: Grid, outer: bool = True) -> tuple[float, float, float, float]:
         r0, r1, c0, c1 = self.outer if outer else self.core
-        x0, y0 = grid.transform * (c0, r1)
-        x1, y1 = grid.transform * (c1, r0)
+        x0, y0 = grid.transform @ (c0, r1)
+        x1, y1 = grid.transform @ (c1, r0)
         return float(x0), float(y0), float(x1), float(y1)
 
 

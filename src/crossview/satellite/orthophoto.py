@@ -38,7 +38,7 @@ class OrthoView:
 def rise_direction(rpc: RPCModel, grid: Grid, h: float) -> np.ndarray:
     """(dE, dN) a ground point's image-equivalent position moves per metre of height:
     towards the satellite, tan(zenith) long."""
-    col, row = rpc.project(*utm_to_lonlat(*(grid.transform * (grid.width / 2, grid.height / 2)), grid.epsg), h)
+    col, row = rpc.project(*utm_to_lonlat(*(grid.transform @ (grid.width / 2, grid.height / 2)), grid.epsg), h)
     lon, lat = rpc.localize(np.array([col, col]), np.array([row, row]), np.array([h, h + 10.0]))
     e, n = lonlat_to_utm(lon, lat, grid.epsg)
     return np.array([(e[1] - e[0]) / 10.0, (n[1] - n[0]) / 10.0])
@@ -117,7 +117,7 @@ def true_ortho(dsm: np.ndarray, grid: Grid, views: list[OrthoView], order: list[
     cells = np.flatnonzero(np.isfinite(z))
     if cells.size == 0:
         return pan.reshape(dsm.shape), None if ms is None else ms.reshape(nb, *dsm.shape), used.reshape(dsm.shape)
-    x, y = grid.transform * ((cells % grid.width) + 0.5, (cells // grid.width) + 0.5)
+    x, y = grid.transform @ ((cells % grid.width) + 0.5, (cells // grid.width) + 0.5)
     lon, lat = utm_to_lonlat(np.asarray(x), np.asarray(y), grid.epsg)
     todo = np.ones(cells.size, bool)
     hmed = float(np.nanmedian(dsm))
