@@ -172,3 +172,23 @@ def test_photo_consistency_keeps_the_height_the_images_agree_on():
     assert np.nanmedian(np.abs(out[[0, 2], 25:55, 25:55] - 200.0)) < 1e-3
     fixed = out[:, 101:105, 101:105]
     assert np.nanmedian(np.abs(fixed - 200.0)) < 0.5             # the neighbourhood's surface wins
+
+
+@pytest.mark.parametrize("k", [1, 2, 5])
+def test_median_fusion_is_the_nan_median_of_the_supported_cells(k):
+    import warnings
+
+    from crossview.satellite.fusion import median_fusion
+
+    rng = np.random.default_rng(k)
+    stack = rng.normal(200, 5, (k, 60, 70)).astype(np.float32)
+    stack[rng.random(stack.shape) < 0.4] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        want = np.nanmedian(stack, axis=0).astype(np.float32)
+    n = np.isfinite(stack).sum(axis=0)
+    for support in (1, 2, 3):
+        got = median_fusion(stack, support)
+        w = want.copy()
+        w[n < min(support, k)] = np.nan
+        np.testing.assert_array_equal(got, w)
