@@ -189,3 +189,14 @@ def test_quicklook_png(tmp_path):
     c = np.asarray(Image.open(write_png_quicklook(tmp_path / "c.png", rgb, nodata=-9999)))
     assert c.shape == (50, 40, 4) and c[-1, -1, 0] == 255 and c[-1, -1, 2] == 0
     assert [p.name for p in sorted(tmp_path.iterdir())] == ["c.png", "g.png", "q.png"]
+
+
+@pytest.mark.parametrize("cog", [True, False])
+def test_threaded_compression_writes_the_same_bytes(tmp_path, cog):
+    rng = np.random.default_rng(5)
+    data = np.cumsum(rng.normal(0, 0.2, (3, 1100, 900)), axis=2).astype(np.float32)
+    r = Raster(data, Affine(0.5, 0, 500000.0, 0, -0.5, 4400000.0), "EPSG:32617", float("nan"), ("a", "b", "c"))
+    paths = [write_raster(tmp_path / f"r{i}.tif", r, cog=cog) for i in range(3)]
+    blobs = [p.read_bytes() for p in paths]
+    assert blobs[0] == blobs[1] == blobs[2]
+    np.testing.assert_array_equal(read_raster(paths[0]).data, data)

@@ -186,6 +186,9 @@ def _compression(compress: str | None, dtype: np.dtype) -> dict:
         # Differencing before deflate/LZW/ZSTD is what makes smooth DSMs and imagery
         # compress: 2 (horizontal) for integers, 3 (floating point) for floats.
         opts["PREDICTOR"] = "3" if np.issubdtype(dtype, np.floating) else "2"
+    if c != "NONE":
+        # Blocks compressed on every core; GDAL still writes them in order (same bytes).
+        opts["NUM_THREADS"] = "ALL_CPUS"
     return opts
 
 
