@@ -191,6 +191,17 @@ def test_quicklook_png(tmp_path):
     assert [p.name for p in sorted(tmp_path.iterdir())] == ["c.png", "g.png", "q.png"]
 
 
+def test_quicklook_of_a_large_raster_is_decimated_to_fit(tmp_path):
+    d = np.arange(90 * 50, dtype=np.float32).reshape(90, 50)
+    d[6, 9] = np.nan                               # a kept cell (step 3): transparent in the preview
+    im = np.asarray(Image.open(write_png_quicklook(tmp_path / "q.png", d, vmin=0, vmax=4500, max_side=40)))
+    assert im.shape == (30, 17, 4)                 # step 3 along both axes
+    assert im[2, 3, 3] == 0 and im[2, 2, 3] == 255
+    full = np.asarray(Image.open(write_png_quicklook(tmp_path / "f.png", d, vmin=0, vmax=4500, max_side=None)))
+    assert full.shape == (90, 50, 4)
+    np.testing.assert_array_equal(im[..., :3], full[::3, ::3, :3])
+
+
 @pytest.mark.parametrize("cog", [True, False])
 def test_threaded_compression_writes_the_same_bytes(tmp_path, cog):
     rng = np.random.default_rng(5)

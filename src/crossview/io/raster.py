@@ -340,6 +340,9 @@ def _crs_string(crs) -> str | None:
 
 
 # -- quicklooks --------------------------------------------------------------------------
+# A preview, not the product: a large city's full-resolution PNGs took minutes to encode.
+QUICKLOOK_MAX_SIDE = 4096
+
 def _stretch(band: np.ndarray, ok: np.ndarray, vmin: float | None, vmax: float | None) -> np.ndarray:
     vals = band[ok].astype(np.float64)
     lo = vmin if vmin is not None else (np.percentile(vals, 2) if vals.size else 0.0)
@@ -352,10 +355,11 @@ def _stretch(band: np.ndarray, ok: np.ndarray, vmin: float | None, vmax: float |
 
 def write_png_quicklook(path: str | Path, array: np.ndarray | Raster, vmin: float | None = None,
                         vmax: float | None = None, cmap: str | None = None, *,
-                        nodata: float | None = None) -> Path:
+                        nodata: float | None = None, max_side: int | None = QUICKLOOK_MAX_SIDE) -> Path:
     """RGBA PNG preview: one band through a matplotlib colormap (default 'gray'), or three
     bands (bands-first, as in `Raster`) as RGB. Stretch 2%-98% of valid values unless
-    vmin/vmax are given; nodata, NaN and masked cells are transparent.
+    vmin/vmax are given; nodata, NaN and masked cells are transparent. Rasters longer
+    than `max_side` are decimated by a whole step to fit (None: full resolution).
     """
     from PIL import Image
 
@@ -367,6 +371,11 @@ def write_png_quicklook(path: str | Path, array: np.ndarray | Raster, vmin: floa
     a = a[None] if a.ndim == 2 else a
     if a.ndim != 3 or a.shape[0] not in (1, 3):
         raise ValueError(f"quicklook needs (rows, cols) or (3, rows, cols), got {np.shape(array)}")
+    step = 1 if max_side is None else max(1, -(-max(a.shape[1:]) // max_side))
+    if step > 1:
+        a = a[:, ::step, ::step]
+        if mask is not None:
+            mask = mask[..., ::step, ::step]
     ok = _valid(a, nodata)
     if mask is not None:
         ok &= ~(mask if mask.ndim == 3 else mask[None])
