@@ -64,10 +64,14 @@ def drop_small_components(f: np.ndarray, min_faces: int) -> np.ndarray:
         return f
     eid, uniq = _edges(f)
     k = len(f)
+    # Components of the graph of faces and edges (a face joined to its three edges):
+    # the same face components as face-face adjacency, without the sparse product
+    # that builds the latter (gigabytes for a city-sized mesh).
     face_of = np.repeat(np.arange(k), 3)
-    inc = sp.csr_matrix((np.ones(3 * k), (face_of, eid.ravel())), shape=(k, uniq.size))
-    adj = inc @ inc.T
-    _, lab = connected_components(adj, directed=False)
+    n = k + uniq.size
+    g = sp.csr_matrix((np.ones(3 * k, np.int8), (face_of, k + eid.ravel())), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    lab = lab[:k]
     size = np.bincount(lab)
     return f[size[lab] >= min_faces]
 

@@ -104,6 +104,8 @@ def run(ctx) -> None:
             parts = ctx.executor.map(run_tile, tasks, desc="mesh tiles", unit="tile")
         except InputError as e:
             raise InputError(str(e), las_path) from None
+    tile_points = [int(len(t.points)) for t in tasks]
+    del tasks                                       # the tiles' point copies, before the stitch's peak
     with rep.phase("stitch_cleanup"):
         v, f, used, face_counts = stitch(points, parts, params)
     if not len(f):
@@ -125,12 +127,12 @@ def run(ctx) -> None:
         "satellite_sigma_vertical_m": round(params.satellite_sigma, 4),
         "height_margin_m": round(params.height_margin, 4),
         "height_full_cells": summed("height_full_cells"), "height_free_cells": summed("height_free_cells"),
-        "points": len(points), "tiles": len(tasks),
+        "points": len(points), "tiles": len(tile_points),
         "cells": summed("cells"), "rays": summed("rays"), "rays_vertical": summed("rays_vertical"),
         "cells_visited": summed("cells_visited"), "graph_nodes": summed("graph_nodes"),
         "graph_edges": summed("graph_edges"), "filled_cells": summed("filled_cells"),
         "faces": face_counts, "vertices": int(len(v)),
-        "tile_points": [int(len(t.points)) for t in tasks],
+        "tile_points": tile_points,
     })
 
     if cfg.poisson_baseline:

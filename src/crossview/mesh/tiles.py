@@ -100,15 +100,23 @@ def run_tile(task: TileTask) -> TileMesh:
     centroid = local.vertices[f].mean(axis=1)
     own = _in_box(centroid[:, :2], task.tile.core_lo, task.tile.core_hi, 0.0)
     gids = task.point_ids[local.vertex_ids]
-    return TileMesh(local.vertices, gids[f[own]], np.zeros(0, np.int64), local.counts, local.timings_s)
+    # Faces only: the stitch takes the vertices from the full point set (a large city's
+    # tiles would otherwise ship and hold every vertex a second time).
+    return TileMesh(np.zeros((0, 3)), gids[f[own]], np.zeros(0, np.int64), local.counts, local.timings_s)
 
 
 def stitch(points: RayPoints, parts: list[TileMesh], params: MeshParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Union of the tiles' faces (global ids), then the cleanup on the whole mesh."""
     faces = np.concatenate([p.faces for p in parts]) if parts else np.zeros((0, 3), np.int64)
     if len(faces):
+        # The first of each set of faces with the same three vertices (a face both tiles
+        # of a border kept), by a lexicographic sort: np.unique(axis=0) copies the rows
+        # into a void array and sorts that, several times the memory of the faces.
         key = np.sort(faces, axis=1)
-        _, first = np.unique(key, axis=0, return_index=True)
-        faces = faces[np.sort(first)]
+        order = np.lexsort(key.T[::-1])
+        k = key[order]
+        new = np.r_[True, (k[1:] != k[:-1]).any(axis=1)]
+        del k, key
+        faces = faces[np.sort(order[new])]
     return clean_mesh(points.xyz, faces, params.max_edge_factor, params.min_component_faces,
                       params.smoothing_iterations, params.wall_max_nz)
