@@ -84,19 +84,6 @@ def test_align_takes_the_scale_drift_out():
         assert down_err < 0.3
 
 
-def test_align_without_warp_keeps_the_shape_and_finds_the_similarity():
-    rng = np.random.default_rng(2)
-    truth = _drive()
-    est, R = _drifted(truth, scale_end=1.0, yaw_end_deg=0.0)       # a drift-free map in its own frame
-    t, track = _track(truth, rng, z_bias_m=0.0)
-    al, per = gps_prior.align(est, R, t, track, warp=False)
-    assert al.ok and al.priors == {} and np.isnan(al.rms_warped_m)
-    assert all(T is per[0] for T in per)                           # one similarity: the shape is kept
-    mapped = per[0].apply(est)
-    assert np.sqrt(np.mean(np.sum((mapped - truth) ** 2, axis=1))) < 0.3
-    assert abs(al.rms_rigid_m - np.sqrt(2.0)) < 0.3                # the fixes' own noise, 1 m per axis
-
-
 def test_align_refuses_a_straight_track_and_too_few_fixes():
     rng = np.random.default_rng(1)
     straight = np.stack([np.arange(200.0), np.zeros(200), np.full(200, 1.5)], 1)

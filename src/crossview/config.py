@@ -177,10 +177,6 @@ class GroundConfig(_Section):
                             "and its final BA holds the keyframes to them (bundle.gps_sigma_m); the ground "
                             "frame is then UTM minus an origin (report.json: gps). The ground bench runs "
                             "without GPS")
-    gps_mode: Literal["hold", "align"] = Field(
-        "hold", description="hold: the fixes are priors in the final BA (after a drift warp onto them); "
-        "align: the final BA keeps the camera-height scale alone and the segment is then put on the fixes "
-        "by one levelled similarity, so the video's shape is not bent to the fixes' wandering bias")
     bundle: BundleConfig = BundleConfig()
     height_scale: HeightScaleConfig = HeightScaleConfig()
     dense: DenseGroundConfig = DenseGroundConfig()

@@ -101,8 +101,8 @@ def level_rotation(rotations: np.ndarray) -> np.ndarray | None:
     return rotation_from_axis_angle(v / sn * np.arctan2(sn, up[2]))
 
 
-def align(centres: np.ndarray, rotations: np.ndarray, times: np.ndarray, track: GpsTrack, *,
-          warp: bool = True) -> tuple[Alignment, list[Sim3]]:
+def align(centres: np.ndarray, rotations: np.ndarray, times: np.ndarray, track: GpsTrack
+          ) -> tuple[Alignment, list[Sim3]]:
     """Per keyframe (centres (n, 3) in the map frame, cam_from_world rotations (n, 3, 3),
     times (n,)) the Sim3 into the track's frame, and the priors. Not ok (and no
     transforms) when too few keyframes have a fix, the fixes lie on a line, or the
@@ -112,8 +112,7 @@ def align(centres: np.ndarray, rotations: np.ndarray, times: np.ndarray, track: 
     bias wanders 6 m): a similarity fitted to them tilted the small city 4 deg. So the
     map is levelled from its own cameras (`level_rotation`), only heading, scale and
     position come from the fixes (their heights give one offset), and the priors hold
-    each keyframe at its fix in plan and at its own levelled height. Without `warp`,
-    every keyframe gets the one similarity and there are no priors (`gps_mode: align`)."""
+    each keyframe at its fix in plan and at its own levelled height."""
 
     g, valid = track.at(times)
     idx = np.flatnonzero(valid)
@@ -137,8 +136,6 @@ def align(centres: np.ndarray, rotations: np.ndarray, times: np.ndarray, track: 
     c1 = S.apply(centres)
     rms_rigid = float(np.sqrt(np.mean(np.sum((c1[idx, :2] - g[idx, :2]) ** 2, axis=1))))
 
-    if not warp:
-        return Alignment(True, f"{len(idx)} keyframes with a fix", {}, rms_rigid, float("nan")), [S] * len(centres)
     s = arc_length(c1[:, :2])
     origin = c1[idx, :2].mean(0)
     warp, _ = fit_smooth_warp(s[idx], origin, c1[idx, :2], g[idx, :2], np.arange(len(idx)), float(s[-1]),

@@ -164,14 +164,12 @@ def run(ctx) -> None:
     if gps is not None:
         al = [segments[i].gps for i in main_ids]
         on = [a for a in al if a is not None and a.ok]
-        rep.extra["gps"] = {"epsg": gps.epsg, "origin": gps.origin.tolist(), "mode": cfg.gps_mode,
-                            "sigma_m": gps.sigma_m if cfg.gps_mode == "hold" else None,
+        rep.extra["gps"] = {"epsg": gps.epsg, "origin": gps.origin.tolist(), "sigma_m": gps.sigma_m,
                             "frame": "UTM minus origin" if on else "the first keyframe's (not put on the track)",
                             "segments_on_track": len(on),
                             "keyframes_with_prior": sum(len(a.priors) for a in on),
                             "rms_rigid_m": [round(a.rms_rigid_m, 3) for a in on],
-                            "rms_warped_m": [round(a.rms_warped_m, 3) if np.isfinite(a.rms_warped_m) else None
-                                             for a in on],
+                            "rms_warped_m": [round(a.rms_warped_m, 3) for a in on],
                             "not_on_track": [a.reason for a in al if a is not None and not a.ok]}
     rep.extra["height_scale"] = [segments[i].height.summary() for i in main_ids if segments[i].height is not None]
     unreg = len(status) - len(registered)

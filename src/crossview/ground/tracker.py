@@ -609,23 +609,22 @@ class Tracker:
         log.debug("full BA %d keyframes: fx %.1f k1 %.3f, cost %.3g -> %.3g", nk, self.K.fx,
                   self.K.k1, res.initial_cost, res.final_cost)
 
-    def _put_on_gps(self, seg: Segment, warp: bool = True) -> None:
-        """Align the closing segment to the GPS track (gps_prior): with the drift warp
-        before its final BA, which then carries the fixes as priors; without, by one
-        similarity after it."""
+    def _put_on_gps(self, seg: Segment) -> None:
+        """Align the closing segment to the GPS track (gps_prior): its final BA then
+        carries the fixes as priors."""
         smap = seg.smap
         time_of = {tr.frame: tr.time for tr in seg.tracks}
         times = np.array([time_of.get(kf.frame, np.nan) for kf in smap.keyframes])
         al, per = gps_prior.align(np.array([kf.pose.center for kf in smap.keyframes]),
-                                  np.array([kf.pose.R for kf in smap.keyframes]), times, self.gps, warp=warp)
+                                  np.array([kf.pose.R for kf in smap.keyframes]), times, self.gps)
         seg.gps = al
         if not al.ok:
             log.warning("ground: segment of %d keyframes not put on the GPS track: %s", len(smap.keyframes),
                         al.reason)
             return
         self._move_segment(seg, per)
-        log.info("ground: segment put on the GPS track (%s): %.2f m RMS after one similarity%s", al.reason,
-                 al.rms_rigid_m, f", {al.rms_warped_m:.2f} m after the drift warp" if warp else "")
+        log.info("ground: segment put on the GPS track (%s): %.2f m RMS after one similarity, %.2f m after "
+                 "the drift warp", al.reason, al.rms_rigid_m, al.rms_warped_m)
 
     def _move_segment(self, seg: Segment, per: list) -> None:
         """Move a closing segment by per-keyframe similarities. A bridge already started
@@ -693,11 +692,8 @@ class Tracker:
             self.seg = seg
             if self.cfg.height_scale.enabled:
                 self._level_scale(seg)
-            hold = self.cfg.gps_mode == "hold"
-            if self.gps is not None and hold:
+            if self.gps is not None:
                 self._put_on_gps(seg)
             self._full(max_iterations=self.b.final_iterations, final=True)
-            if self.gps is not None and not hold:
-                self._put_on_gps(seg, warp=False)
             self.seg = None
         self.segments.append(seg)
