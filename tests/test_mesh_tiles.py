@@ -52,3 +52,43 @@ def test_planning_cost_does_not_grow_with_the_number_of_tiles():
     assert n_many >= 16 * n_few
     # Scanning every point per tile (the old planner) made the 16x more tiles cost ~10x.
     assert many < 4 * few + 0.2
+
+
+def _grid_faces(n, offset=0):
+    """Two triangles per cell of an n x n vertex grid (an edge-connected sheet)."""
+    i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1), indexing="ij")
+    a = (i * n + j).ravel() + offset
+    b, c, d = a + 1, a + n, a + n + 1
+    return np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+
+
+def test_small_components_go_and_big_ones_stay_whole():
+    from crossview.mesh.cleanup import drop_small_components
+
+    big = _grid_faces(12)                         # 242 faces
+    small = _grid_faces(3, offset=1000)           # 8 faces
+    corner = np.array([[2000, 2001, 2002], [2001, 2002, 2003], [2000, 2004, 2005]])  # 2 + 1 (vertex-only touch)
+    f = np.concatenate([small, big, corner])
+    kept = drop_small_components(f, 9)
+    np.testing.assert_array_equal(kept, big)
+    np.testing.assert_array_equal(drop_small_components(f, 2), np.concatenate([small, big, corner[:2]]))
+
+
+def test_stitch_keeps_the_first_copy_of_faces_both_tiles_made():
+    from crossview.mesh.reconstruct import TileMesh
+    from crossview.mesh.tiles import stitch
+
+    rng = np.random.default_rng(0)
+    n = 30
+    xyz = np.c_[np.repeat(np.arange(n), n), np.tile(np.arange(n), n), rng.normal(0, 0.01, n * n)].astype(float)
+    pts = RayPoints(xyz, np.zeros(n * n, np.uint8), np.zeros(n * n + 1, np.int64), np.zeros(0, np.int32),
+                    np.zeros(n * n, bool))
+    faces = _grid_faces(n)
+    a, b = faces[:900], faces[800:]
+    b = b.copy()
+    b[:100] = b[:100][:, [1, 2, 0]]               # the shared faces in another vertex order
+    parts = [TileMesh(np.zeros((0, 3)), a, np.zeros(0, np.int64)), TileMesh(np.zeros((0, 3)), b, np.zeros(0, np.int64))]
+    params = MeshParams(max_edge_factor=np.inf, min_component_faces=0, smoothing_iterations=0)
+    v, f, used, counts = stitch(pts, parts, params)
+    assert counts["cut"] == len(faces)
+    np.testing.assert_array_equal(used[f], faces)   # tile a's copies, in the tiles' order
