@@ -92,3 +92,19 @@ def test_stitch_keeps_the_first_copy_of_faces_both_tiles_made():
     v, f, used, counts = stitch(pts, parts, params)
     assert counts["cut"] == len(faces)
     np.testing.assert_array_equal(used[f], faces)   # tile a's copies, in the tiles' order
+
+
+def test_merge_numbers_clusters_like_a_row_unique_of_the_voxel_keys(monkeypatch):
+    from crossview.mesh import prepare
+
+    rng = np.random.default_rng(7)
+    xyz = np.c_[rng.uniform(0, 50, 30000), rng.uniform(0, 40, 30000), rng.uniform(0, 5, 30000)]
+    group = rng.integers(0, 2, 30000).astype(np.uint8)
+    merged, cluster = prepare.merge_close_points(xyz, group, 0.5)
+    key = np.c_[np.floor((xyz - xyz.min(axis=0)) / 0.5).astype(np.int64), group]
+    _, want = np.unique(key, axis=0, return_inverse=True)
+    np.testing.assert_array_equal(cluster, want.ravel())
+    # keys too wide for one integer take the row unique itself
+    monkeypatch.setattr(prepare, "_MAX_KEY_BITS", 0)
+    np.testing.assert_array_equal(prepare.merge_close_points(xyz, group, 0.5)[1], want.ravel())
+    assert np.allclose(merged[cluster[0]], xyz[cluster == cluster[0]].mean(axis=0))

@@ -40,6 +40,9 @@ class RayPoints:
         return RayPoints(self.xyz[index], self.source[index], offsets, ids, self.vertical[index])
 
 
+_MAX_KEY_BITS = 62          # a voxel key as one int64 when its ranges fit
+
+
 def merge_close_points(xyz: np.ndarray, group: np.ndarray, distance: float) -> tuple[np.ndarray, np.ndarray]:
     """Cluster points of the same `group` that fall in one cube of side `distance`.
 
@@ -54,7 +57,18 @@ def merge_close_points(xyz: np.ndarray, group: np.ndarray, distance: float) -> t
         return xyz.copy(), np.arange(n, dtype=np.int64)
     key = np.floor((xyz - xyz.min(axis=0)) / distance).astype(np.int64)
     key = np.concatenate([key, group.reshape(-1, 1).astype(np.int64)], axis=1)
-    _, cluster = np.unique(key, axis=0, return_inverse=True)
+    key -= key.min(axis=0)
+    span = key.max(axis=0) + 1
+    if np.sum(np.log2(span.astype(np.float64))) < _MAX_KEY_BITS:
+        # One integer per voxel in the same lexicographic order as the rows: the same
+        # cluster numbers as unique(axis=0), which sorts rows as void bytes (slow, and
+        # several copies of the keys for a city's 20 M points).
+        flat = key[:, 0]
+        for k in range(1, key.shape[1]):
+            flat = flat * span[k] + key[:, k]
+        _, cluster = np.unique(flat, return_inverse=True)
+    else:
+        _, cluster = np.unique(key, axis=0, return_inverse=True)
     cluster = cluster.ravel().astype(np.int64)
     m = int(cluster.max()) + 1
     counts = np.bincount(cluster, minlength=m).astype(np.float64)
