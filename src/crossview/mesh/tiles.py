@@ -73,8 +73,9 @@ def tile_tasks(points: RayPoints, centres: np.ndarray, params: MeshParams, spaci
     nx, ny = len(xs) - 1, len(ys) - 1
     cx = np.clip(np.searchsorted(xs, xy[:, 0], side="right") - 1, 0, nx - 1)
     cy = np.clip(np.searchsorted(ys, xy[:, 1], side="right") - 1, 0, ny - 1)
-    order = np.argsort(cx * ny + cy, kind="stable")
-    bounds = np.searchsorted((cx * ny + cy)[order], np.arange(nx * ny + 1))
+    cell = cx * ny + cy
+    order = np.argsort(cell, kind="stable")
+    bounds = np.searchsorted(cell[order], np.arange(nx * ny + 1))
     # How many cells the overlap can reach beyond a core (cores are at least `size` / 2 wide).
     reach = int(np.ceil(overlap / min(np.diff(xs).min(), np.diff(ys).min()))) if overlap > 0 else 0
     tasks = []

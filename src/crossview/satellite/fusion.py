@@ -35,10 +35,9 @@ def median_fusion(stack: np.ndarray, min_support: int = 2) -> np.ndarray:
     srt = np.sort(stack, axis=0)
     lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[None], axis=0)[0]
     hi = np.take_along_axis(srt, (n // 2)[None], axis=0)[0]
-    with np.errstate(invalid="ignore"):
-        med = (lo + hi) / np.float32(2)
-    med[(n == 0) | (n < min(min_support, stack.shape[0]))] = np.nan
-    return med.astype(np.float32)
+    med = (lo + hi) / np.float32(2)                  # NaN where no pair measured the cell
+    med[n < min(min_support, stack.shape[0])] = np.nan
+    return med
 
 
 @njit(cache=True, parallel=True)

@@ -38,8 +38,12 @@ class Grid:
                      ) -> tuple[np.ndarray, np.ndarray]:
         r1 = self.height if r1 is None else r1
         c1 = self.width if c1 is None else c1
-        cols, rows = np.meshgrid(np.arange(c0, c1) + 0.5, np.arange(r0, r1) + 0.5)
-        x, y = self.transform @ (cols, rows)
+        cols, rows = np.meshgrid(np.arange(c0, c1), np.arange(r0, r1))
+        return self.centres_of(rows, cols)
+
+    def centres_of(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Map (x, y) of the centres of the cells at integer (rows, cols)."""
+        x, y = self.transform @ (np.asarray(cols) + 0.5, np.asarray(rows) + 0.5)
         return np.asarray(x), np.asarray(y)
 
     def cell_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

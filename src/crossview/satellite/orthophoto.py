@@ -87,15 +87,17 @@ _REMAP_WIDTH, _REMAP_ROWS = 4096, 16384
 def _sample(img: np.ndarray, col: np.ndarray, row: np.ndarray) -> np.ndarray:
     """Bilinear samples at float32 (col, row) of any shape; NaN outside the image."""
     inside = (col >= 0) & (row >= 0) & (col <= img.shape[1] - 1) & (row <= img.shape[0] - 1)
-    # remap wants maps under 32767 on a side: the samples go in rows of _REMAP_WIDTH.
+    # remap wants maps under 32767 on a side: the samples go in rows of _REMAP_WIDTH,
+    # at most _REMAP_ROWS rows per call.
     n = col.size
     rows = max(1, -(-n // _REMAP_WIDTH))
     maps = np.full((2, rows * _REMAP_WIDTH), -1.0, np.float32)
     maps[0, :n], maps[1, :n] = col.ravel(), row.ravel()
+    mc, mr = maps.reshape(2, rows, _REMAP_WIDTH)
     src = np.asarray(img, np.float32)
-    v = np.concatenate([cv2.remap(src, m[0], m[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                  borderValue=np.nan).ravel()
-                        for m in np.array_split(maps.reshape(2, rows, _REMAP_WIDTH), -(-rows // _REMAP_ROWS), axis=1)])
+    v = np.concatenate([cv2.remap(src, mc[s:s + _REMAP_ROWS], mr[s:s + _REMAP_ROWS], cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+                        for s in range(0, rows, _REMAP_ROWS)]).ravel()
     v = v[:n].reshape(col.shape)
     v[~inside] = np.nan
     return v
@@ -115,12 +117,9 @@ def true_ortho(dsm: np.ndarray, grid: Grid, views: list[OrthoView], order: list[
     used = np.full(dsm.size, -1, np.int16)
     z = dsm.ravel()
     cells = np.flatnonzero(np.isfinite(z))
-    if cells.size == 0:
-        return pan.reshape(dsm.shape), None if ms is None else ms.reshape(nb, *dsm.shape), used.reshape(dsm.shape)
-    x, y = grid.transform @ ((cells % grid.width) + 0.5, (cells // grid.width) + 0.5)
-    lon, lat = utm_to_lonlat(np.asarray(x), np.asarray(y), grid.epsg)
+    lon, lat = utm_to_lonlat(*grid.centres_of(*np.divmod(cells, grid.width)), grid.epsg)
     todo = np.ones(cells.size, bool)
-    hmed = float(np.nanmedian(dsm))
+    hmed = float(np.median(z[cells])) if cells.size else 0.0
     for vi in order:
         v = views[vi]
         if not todo.any():
