@@ -59,6 +59,20 @@ def atomic_dir(final: str | Path) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+@contextlib.contextmanager
+def scratch_dir(near: str | Path, name: str) -> Iterator[Path]:
+    """A temporary folder beside `near`'s files, removed afterwards; a killed run's
+    is removed by `remove_stale_temporaries` (it carries the temporary pattern)."""
+    near = Path(near)
+    near.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_sibling(near / name)
+    tmp.mkdir()
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def write_bytes(path: str | Path, data: bytes) -> Path:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:

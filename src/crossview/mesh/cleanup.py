@@ -1,16 +1,23 @@
 """Mesh cleanup after the cut: over-long edges, non-manifold edges, tiny components, smoothing."""
 from __future__ import annotations
 
+import numba
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+
+
+_CHUNK = 1 << 20             # faces per block: a city's 40 M faces never make full-size float temporaries
 
 
 def edge_lengths(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     """(k, 3) edge lengths of each face, edges 0-1, 1-2, 2-0."""
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    return np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
-                     np.linalg.norm(a - c, axis=1)], axis=1)
+    out = np.empty((len(f), 3))
+    for s in range(0, len(f), _CHUNK):
+        a, b, c = v[f[s:s + _CHUNK, 0]], v[f[s:s + _CHUNK, 1]], v[f[s:s + _CHUNK, 2]]
+        out[s:s + _CHUNK, 0] = np.linalg.norm(b - a, axis=1)
+        out[s:s + _CHUNK, 1] = np.linalg.norm(c - b, axis=1)
+        out[s:s + _CHUNK, 2] = np.linalg.norm(a - c, axis=1)
+    return out
 
 
 def drop_long_edges(v: np.ndarray, f: np.ndarray, factor: float, wall_max_nz: float = 0.0) -> np.ndarray:
@@ -28,6 +35,7 @@ def drop_long_edges(v: np.ndarray, f: np.ndarray, factor: float, wall_max_nz: fl
         return f
     e = edge_lengths(v, f)
     keep = e.max(axis=1) <= factor * np.median(e)
+    del e
     if wall_max_nz > 0 and not keep.all():
         a, b, c = v[f[~keep, 0]], v[f[~keep, 1]], v[f[~keep, 2]]
         n = np.cross(b - a, c - a)
@@ -36,22 +44,64 @@ def drop_long_edges(v: np.ndarray, f: np.ndarray, factor: float, wall_max_nz: fl
     return f[keep]
 
 
-def _edges(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Undirected edge id of each face corner edge (k, 3) and the unique edge keys."""
-    e = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1)
-    e = np.sort(e, axis=2).reshape(-1, 2)
-    key = e[:, 0] * (int(f.max()) + 1) + e[:, 1]
-    uniq, inv = np.unique(key, return_inverse=True)
-    return inv.reshape(-1, 3), uniq
+def corner_edge_keys(f: np.ndarray) -> np.ndarray:
+    """One int64 per face corner edge (0-1, 1-2, 2-0), equal for the same undirected edge;
+    row-major, so corner c of face i is entry 3 i + c."""
+    n = int(f.max()) + 1 if len(f) else 1
+    key = np.empty((len(f), 3), np.int64)
+    for c, (p, q) in enumerate(((0, 1), (1, 2), (2, 0))):
+        x, y = f[:, p].astype(np.int64), f[:, q].astype(np.int64)
+        key[:, c] = np.minimum(x, y) * n + np.maximum(x, y)
+    return key.ravel()
+
+
+@numba.njit(cache=True)
+def _faces_on_edges_shared_by_more_than(key, order, limit):
+    bad = np.zeros(key.size // 3, np.bool_)
+    i, n = 0, key.size
+    while i < n:
+        j = i + 1
+        while j < n and key[order[j]] == key[order[i]]:
+            j += 1
+        if j - i > limit:
+            for t in range(i, j):
+                bad[order[t] // 3] = True
+        i = j
+    return bad
+
+
+@numba.njit(cache=True)
+def _root(parent, a):
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]           # path halving
+        a = parent[a]
+    return a
+
+
+@numba.njit(cache=True)
+def _edge_component_roots(key, order):
+    """Union-find of faces over shared edges: the root face of each face's component."""
+    k = key.size // 3
+    parent = np.arange(k)
+    for t in range(1, key.size):
+        if key[order[t]] == key[order[t - 1]]:
+            a, b = _root(parent, order[t] // 3), _root(parent, order[t - 1] // 3)
+            if a != b:
+                parent[max(a, b)] = min(a, b)
+    for i in range(k):
+        parent[i] = _root(parent, i)
+    return parent
 
 
 def drop_nonmanifold(f: np.ndarray) -> np.ndarray:
     """Faces on an edge shared by more than two faces are removed (where the cut
     touches itself along an edge); repeated because removal can expose new ones."""
     while len(f):
-        eid, uniq = _edges(f)
-        count = np.bincount(eid.ravel(), minlength=uniq.size)
-        bad = (count[eid] > 2).any(axis=1)
+        key = corner_edge_keys(f)
+        # Keys and one argsort: a city's 100 M corner edges cost 1.6 GB, where
+        # unique(return_inverse) held four such arrays at once.
+        bad = _faces_on_edges_shared_by_more_than(key, np.argsort(key), 2)
+        del key
         if not bad.any():
             break
         f = f[~bad]
@@ -62,23 +112,18 @@ def drop_small_components(f: np.ndarray, min_faces: int) -> np.ndarray:
     """Edge-connected components with fewer than `min_faces` faces are removed (floaters)."""
     if not len(f) or min_faces <= 1:
         return f
-    eid, uniq = _edges(f)
-    k = len(f)
-    # Components of the graph of faces and edges (a face joined to its three edges):
-    # the same face components as face-face adjacency, without the sparse product
-    # that builds the latter (gigabytes for a city-sized mesh).
-    face_of = np.repeat(np.arange(k), 3)
-    n = k + uniq.size
-    g = sp.csr_matrix((np.ones(3 * k, np.int8), (face_of, k + eid.ravel())), shape=(n, n))
-    _, lab = connected_components(g, directed=False)
-    lab = lab[:k]
-    size = np.bincount(lab)
-    return f[size[lab] >= min_faces]
+    key = corner_edge_keys(f)
+    # Union-find over the sorted edge keys, not scipy's connected_components: its
+    # face-edge graph (float weights, a transposed copy) took gigabytes for a city.
+    root = _edge_component_roots(key, np.argsort(key))
+    del key
+    size = np.bincount(root, minlength=len(f))
+    return f[size[root] >= min_faces]
 
 
 def compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Only the referenced vertices: (vertices, faces, original index of each kept vertex)."""
-    used = np.unique(f)
+    used = np.flatnonzero(np.bincount(f.ravel(), minlength=len(v)))      # = unique(f), without its sort
     remap = np.full(len(v), -1, np.int64)
     remap[used] = np.arange(used.size)
     return v[used], remap[f], used

@@ -11,10 +11,12 @@ import numpy as np
 
 from crossview.errors import InputError
 from crossview.geometry.geodesy import LocalFrame
+from crossview.io.atomic import scratch_dir
 from crossview.io.colmap import read_colmap_model
 from crossview.io.mesh import Mesh, write_mesh
 from crossview.io.pointcloud import SOURCE_GROUND, SOURCE_SATELLITE, read_las, read_las_crs
 from crossview.mesh import poisson
+from crossview.mesh.pointstore import save_points
 from crossview.mesh.prepare import grid_spacing, prepare_points
 from crossview.mesh.reconstruct import check_points, params_for_data, wall_step
 from crossview.mesh.tiles import run_tile, stitch, tile_tasks
@@ -50,15 +52,14 @@ def local_frame(xyz: np.ndarray, crs_wkt: str | None, path) -> LocalFrame:
                                   float(np.floor(lo[2]))))
 
 
-def run(ctx) -> None:
-    ws, cfg, rep = ctx.ws, ctx.cfg.mesh, ctx.report
-    las_path = ws.registration("fused.las")
-    with rep.phase("read"):
-        cloud = read_las(las_path)
-        if len(cloud) == 0:
-            raise InputError("the fused cloud is empty", las_path)
-        model = read_colmap_model(ws.registration("cameras"))
-        frame = local_frame(cloud.xyz, read_las_crs(las_path), las_path)
+def read_inputs(las_path, cameras_dir, log) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, LocalFrame]:
+    """The fused cloud and the camera centres in the mesh's local frame:
+    (xyz, source, visibility offsets, camera rows, camera centres, frame)."""
+    cloud = read_las(las_path)
+    if len(cloud) == 0:
+        raise InputError("the fused cloud is empty", las_path)
+    model = read_colmap_model(cameras_dir)
+    frame = local_frame(cloud.xyz, read_las_crs(las_path), las_path)
     xyz = frame.utm_to_local(cloud.xyz)
     centres_utm, rows = camera_centres(model)
     centres = frame.utm_to_local(centres_utm)
@@ -73,11 +74,19 @@ def run(ctx) -> None:
         source = cloud.source
     mapped, known = visibility_rows(ids, rows)
     if ids.size and not known.all():
-        ctx.log.warning("%d visibility entries name cameras absent from registration/cameras: ignored",
-                        int((~known).sum()))
-    owner = np.repeat(np.arange(len(cloud)), np.diff(offsets))[known]
-    offsets = np.concatenate([[0], np.cumsum(np.bincount(owner, minlength=len(cloud)))]).astype(np.int64)
-    ids = mapped[known].astype(np.int32)
+        log.warning("%d visibility entries name cameras absent from registration/cameras: ignored",
+                    int((~known).sum()))
+        owner = np.repeat(np.arange(len(cloud)), np.diff(offsets))[known]
+        offsets = np.concatenate([[0], np.cumsum(np.bincount(owner, minlength=len(cloud)))]).astype(np.int64)
+    return xyz, source, offsets, mapped[known].astype(np.int32), centres, frame
+
+
+def run(ctx) -> None:
+    ws, cfg, rep = ctx.ws, ctx.cfg.mesh, ctx.report
+    las_path = ws.registration("fused.las")
+    with rep.phase("read"):
+        xyz, source, offsets, ids, centres, frame = read_inputs(las_path, ws.registration("cameras"), ctx.log)
+    n_input, n_cameras = len(xyz), len(centres)
     n_sat, n_ground = int((source == SOURCE_SATELLITE).sum()), int((source == SOURCE_GROUND).sum())
     if n_ground and not n_sat:
         ctx.log.info("no satellite points: meshing from the ground cameras alone")
@@ -97,17 +106,24 @@ def run(ctx) -> None:
         # The area term's unit: a satellite grid cell (the coarsest sampling), so it stays
         # small next to one ray however dense the ground points are.
         spacing = float(cell)
+    n_points = len(points)
+    del xyz, source, offsets, ids, sat_xy     # the main process keeps only the prepared points
     params = params_for_data(cfg, prep, cell)
-    tasks = tile_tasks(points, centres, params, spacing, cfg.tile_size_m, cfg.tile_overlap_m)
-    with rep.phase("tiles"):
-        try:
-            parts = ctx.executor.map(run_tile, tasks, desc="mesh tiles", unit="tile")
-        except InputError as e:
-            raise InputError(str(e), las_path) from None
-    tile_points = [int(len(t.points)) for t in tasks]
-    del tasks                                       # the tiles' point copies, before the stitch's peak
+    with scratch_dir(ws.stage_dir("mesh"), "points") as store:
+        save_points(points, store)
+        tasks = tile_tasks(points.xyz[:, :2], store, centres, params, spacing, cfg.tile_size_m, cfg.tile_overlap_m)
+        tile_points = [int(len(t.point_ids)) for t in tasks]
+        with rep.phase("tiles"):
+            try:
+                parts = ctx.executor.map(run_tile, tasks, desc="mesh tiles", unit="tile")
+            except InputError as e:
+                raise InputError(str(e), las_path) from None
+        del tasks
+    vertices = points.xyz
+    del points
     with rep.phase("stitch_cleanup"):
-        v, f, used, face_counts = stitch(points, parts, params)
+        v, f, used, face_counts = stitch(vertices, parts, params)
+    del vertices
     if not len(f):
         raise InputError("the cut left no surface (no rays cross the points?)", las_path)
     with rep.phase("write"):
@@ -122,12 +138,12 @@ def run(ctx) -> None:
         rep.timings_s[f"tile_{k}"] = round(t, 4)
     summed = lambda key: int(sum(p.counts.get(key, 0) for p in parts))  # noqa: E731
     rep.counts.update({
-        "input_points": len(cloud), "satellite_points": n_sat, "ground_points": n_ground,
-        "cameras": len(model.images), "satellite_grid_m": float(cell), "prepare": prep,
+        "input_points": n_input, "satellite_points": n_sat, "ground_points": n_ground,
+        "cameras": n_cameras, "satellite_grid_m": float(cell), "prepare": prep,
         "satellite_sigma_vertical_m": round(params.satellite_sigma, 4),
         "height_margin_m": round(params.height_margin, 4),
         "height_full_cells": summed("height_full_cells"), "height_free_cells": summed("height_free_cells"),
-        "points": len(points), "tiles": len(tile_points),
+        "points": n_points, "tiles": len(tile_points),
         "cells": summed("cells"), "rays": summed("rays"), "rays_vertical": summed("rays_vertical"),
         "cells_visited": summed("cells_visited"), "graph_nodes": summed("graph_nodes"),
         "graph_edges": summed("graph_edges"), "filled_cells": summed("filled_cells"),
@@ -143,7 +159,8 @@ def run(ctx) -> None:
             with rep.phase("poisson"):
                 # The input cloud itself, not our prepared points: the wall points and the
                 # denoised satellite heights are part of our method, not of the cloud.
+                cloud = read_las(las_path)
                 normals = None if cloud.normals is None else cloud.normals.astype(np.float64)
-                pv, pf = poisson.screened_poisson(xyz, normals, cfg.poisson_depth)
+                pv, pf = poisson.screened_poisson(frame.utm_to_local(cloud.xyz), normals, cfg.poisson_depth)
                 write_mesh(ws.mesh("poisson.ply"), Mesh(pv, pf))
             rep.counts["poisson_faces"] = int(len(pf))

@@ -6,15 +6,20 @@ triangulation; it keeps only the faces whose centroid lies in its core. Vertices
 are input points, so faces from neighbouring tiles share vertex ids and the
 stitched mesh needs no welding; only faces straddling a core border can differ
 between the two tiles, which the overlap makes rare.
+
+A task names its points by id in the prepared points the stage stored once
+(`pointstore`); a city's tiles would otherwise ship every point again in the
+task graph and keep a copy in the main process until the stitch.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
 from crossview.mesh.cleanup import clean_mesh
-from crossview.mesh.prepare import RayPoints
+from crossview.mesh.pointstore import load_subset
 from crossview.mesh.reconstruct import MeshParams, TileMesh, mesh_points
 
 
@@ -28,8 +33,8 @@ class Tile:
 @dataclass(frozen=True, eq=False)
 class TileTask:
     tile: Tile
-    point_ids: np.ndarray      # rows of the full point set
-    points: RayPoints
+    point_ids: np.ndarray      # rows of the stored point set, ascending
+    store: Path                # pointstore folder of the prepared points
     centres: np.ndarray
     params: MeshParams
     spacing: float
@@ -60,14 +65,12 @@ def _in_box(xy: np.ndarray, lo, hi, pad: float) -> np.ndarray:
             (xy[:, 1] >= lo[1] - pad) & (xy[:, 1] < hi[1] + pad))
 
 
-def tile_tasks(points: RayPoints, centres: np.ndarray, params: MeshParams, spacing: float,
-               size: float, overlap: float) -> list[TileTask]:
-    """One task per tile with the points of its core plus `overlap`.
+def tile_point_ids(xy: np.ndarray, size: float, overlap: float) -> list[tuple[Tile, np.ndarray]]:
+    """Each tile with the ids of the points of its core plus `overlap` (tiles with fewer than 4 left out).
 
     The points are sorted into the core grid once; a tile then tests only the cells
     its padded box can reach, so planning is linear in the points, not points x tiles.
     """
-    xy = points.xyz[:, :2]
     lo, hi = xy.min(axis=0), xy.max(axis=0)
     xs, ys = _edges(lo, hi, size)
     nx, ny = len(xs) - 1, len(ys) - 1
@@ -78,15 +81,22 @@ def tile_tasks(points: RayPoints, centres: np.ndarray, params: MeshParams, spaci
     bounds = np.searchsorted(cell[order], np.arange(nx * ny + 1))
     # How many cells the overlap can reach beyond a core (cores are at least `size` / 2 wide).
     reach = int(np.ceil(overlap / min(np.diff(xs).min(), np.diff(ys).min()))) if overlap > 0 else 0
-    tasks = []
+    small = np.int32 if len(xy) < 2**31 else np.int64
+    out = []
     for t in plan_tiles(lo, hi, size):
         i, j = divmod(t.index, ny)
         near = np.concatenate([order[bounds[a * ny + max(0, j - reach)]:bounds[a * ny + min(ny - 1, j + reach) + 1]]
                                for a in range(max(0, i - reach), min(nx - 1, i + reach) + 1)])
         ids = np.sort(near[_in_box(xy[near], t.core_lo, t.core_hi, overlap)])
         if ids.size >= 4:
-            tasks.append(TileTask(t, ids, points.subset(ids), centres, params, spacing))
-    return tasks
+            out.append((t, ids.astype(small)))
+    return out
+
+
+def tile_tasks(xy: np.ndarray, store: Path, centres: np.ndarray, params: MeshParams, spacing: float,
+               size: float, overlap: float) -> list[TileTask]:
+    """One task per tile of the points stored in `store` (whose xy are `xy`)."""
+    return [TileTask(t, ids, Path(store), centres, params, spacing) for t, ids in tile_point_ids(xy, size, overlap)]
 
 
 def run_tile(task: TileTask) -> TileMesh:
@@ -94,19 +104,19 @@ def run_tile(task: TileTask) -> TileMesh:
     params = task.params
     # Components and long edges are judged on the stitched mesh: a tile's cut-off border
     # pieces would otherwise be dropped as "tiny" in both tiles.
-    local = mesh_points(task.points, task.centres,
+    local = mesh_points(load_subset(task.store, task.point_ids), task.centres,
                         replace(params, max_edge_factor=np.inf, min_component_faces=0, smoothing_iterations=0),
                         task.spacing)
     f = local.faces
     centroid = local.vertices[f].mean(axis=1)
     own = _in_box(centroid[:, :2], task.tile.core_lo, task.tile.core_hi, 0.0)
-    gids = task.point_ids[local.vertex_ids]
+    gids = task.point_ids[local.vertex_ids]         # int32 for any city under 2^31 points
     # Faces only: the stitch takes the vertices from the full point set (a large city's
     # tiles would otherwise ship and hold every vertex a second time).
     return TileMesh(np.zeros((0, 3)), gids[f[own]], np.zeros(0, np.int64), local.counts, local.timings_s)
 
 
-def stitch(points: RayPoints, parts: list[TileMesh], params: MeshParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+def stitch(xyz: np.ndarray, parts: list[TileMesh], params: MeshParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Union of the tiles' faces (global ids), then the cleanup on the whole mesh."""
     faces = np.concatenate([p.faces for p in parts]) if parts else np.zeros((0, 3), np.int64)
     if len(faces):
@@ -119,5 +129,5 @@ def stitch(points: RayPoints, parts: list[TileMesh], params: MeshParams) -> tupl
         new = np.r_[True, (k[1:] != k[:-1]).any(axis=1)]
         del k, key
         faces = faces[np.sort(order[new])]
-    return clean_mesh(points.xyz, faces, params.max_edge_factor, params.min_component_faces,
+    return clean_mesh(xyz, faces, params.max_edge_factor, params.min_component_faces,
                       params.smoothing_iterations, params.wall_max_nz)
