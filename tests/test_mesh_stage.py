@@ -86,6 +86,8 @@ def test_stage_writes_mesh_offset_and_report(tmp_path):
         assert report["counts"][key] > 0
     assert {"prepare", "tiles", "tile_delaunay", "tile_visibility", "tile_mincut"} <= set(report["timings_s"])
     assert rep.counts["rays_vertical"] == 1600
+    # The tiles' point store is gone once the mesh is written.
+    assert sorted(p.name for p in ws.stage_dir("mesh").iterdir()) == ["mesh.ply", "offset.json", "report.json"]
 
 
 def test_stage_refuses_an_empty_cloud(tmp_path):
