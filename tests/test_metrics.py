@@ -397,3 +397,30 @@ def test_distance_is_exact_on_a_triangle_soup_near_and_far(monkeypatch):
     surf = M._surface(v, f, s, sf)
     for tau in (0.01, 0.2, 1.0):
         np.testing.assert_array_equal(M._within(q, surf, tau, 8), brute <= tau)
+
+
+def test_tiled_queries_give_the_same_scores_as_the_whole_surface(monkeypatch):
+    """A large estimate is queried in xy tiles of the faces near each tile's points:
+    the same decisions as against the whole mesh, for recall, precision and a region."""
+    import crossview.evaluation.metrics as M
+
+    rng = np.random.default_rng(11)
+    n = 100                                               # faces far smaller than tau: near faces cross tile borders
+    x, y = np.meshgrid(np.linspace(0, 6, n), np.linspace(0, 4, n), indexing="ij")
+    z = 0.3 * np.sin(x) + 0.2 * np.cos(2 * y)
+    v = np.c_[x.ravel(), y.ravel(), z.ravel()]
+    a = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
+    f = np.concatenate([np.c_[a, a + n, a + n + 1], np.c_[a, a + n + 1, a + 1]])
+    est_v = v + rng.normal(0, 0.1, v.shape)
+    keep = ((x[:-1, :-1] % 2 < 1.0) | (y[:-1, :-1] % 1.5 < 0.75)).ravel()
+    est_f = f[np.tile(keep, 2)]                            # holes lower the recall
+    band = lambda p: p[:, 0] < 4                           # noqa: E731
+    tau = 0.15
+    want = [mesh_accuracy(est_v, est_f, v, f, tau, n_samples=4000, region=r) for r in (None, band)]
+    s, sf = sample_surface(est_v, est_f, 4000, np.random.default_rng(0))
+    q = np.concatenate([s, s + rng.normal(0, 0.2, s.shape)])
+    whole = M._within(q, M._surface(est_v, est_f, s, sf), tau, 8)
+    monkeypatch.setattr(M, "_TILE_FACES", 1000)            # about 16 tiles
+    assert [mesh_accuracy(est_v, est_f, v, f, tau, n_samples=4000, region=r) for r in (None, band)] == want
+    np.testing.assert_array_equal(M._within_mesh(q, est_v, est_f, s, sf, tau, 8), whole)
+    assert 0.5 < want[0].recall < 0.97 and want[0].precision > 0.5

@@ -49,6 +49,8 @@ _LOCAL_CRS_WKT = 'LOCAL_CS["crossview local",UNIT["metre",1]]'
 
 _QUERY_CHUNK = 65536  # bounds the (chunk, k, 3, 3) candidate-triangle array to ~40 MB
 _FRONTIER_MAX = 4_000_000  # (point, face) pairs alive in one BVH search: ~0.5 GB of temporaries
+_FACE_CHUNK = 1 << 20      # faces per block where only per-face values are kept
+_TILE_FACES = 2_000_000    # a larger surface is queried in xy tiles, one KD-tree and BVH per tile
 
 
 def _valid(a: np.ndarray, nodata: float | None) -> np.ndarray:
@@ -308,15 +310,17 @@ def _mesh_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"expected (V, 3) vertices and (F, 3) faces, got {v.shape} and {f.shape}")
     if f.size and (f.min() < 0 or f.max() >= len(v)):
         raise ValueError(f"face indices outside 0..{len(v) - 1}")
-    return v, f.astype(np.int64)
+    return v, f.astype(np.int64, copy=False)
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int,
                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """`n` points uniform by area on a triangle mesh, and the face of each."""
     v, f = _mesh_arrays(vertices, faces)
-    tri = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = np.empty(len(f))
+    for a in range(0, len(f), _FACE_CHUNK):      # a city mesh's (F, 3, 3) corners would be gigabytes
+        tri = v[f[a:a + _FACE_CHUNK]]
+        area[a:a + _FACE_CHUNK] = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     if n <= 0 or not len(f) or not area.sum() > 0:
         return np.empty((0, 3)), np.empty(0, np.int64)
     cdf = np.cumsum(area)
@@ -325,7 +329,7 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int,
     u, w = rng.random((2, n))
     flip = u + w > 1.0
     u[flip], w[flip] = 1.0 - u[flip], 1.0 - w[flip]
-    t = tri[fid]
+    t = v[f[fid]]
     pts = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + w[:, None] * (t[:, 2] - t[:, 0])
     return pts, fid
 
@@ -508,6 +512,45 @@ def _within(points: np.ndarray, surf: _Surface, tau: float, k: int) -> np.ndarra
     return ok
 
 
+def _face_xy_bounds(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = np.empty((len(f), 2)), np.empty((len(f), 2))
+    for a in range(0, len(f), _FACE_CHUNK):
+        xy = v[f[a:a + _FACE_CHUNK], :2]
+        lo[a:a + _FACE_CHUNK], hi[a:a + _FACE_CHUNK] = xy.min(axis=1), xy.max(axis=1)
+    return lo, hi
+
+
+def _within_mesh(points: np.ndarray, v: np.ndarray, f: np.ndarray, samples: np.ndarray,
+                 sample_faces: np.ndarray, tau: float, k: int) -> np.ndarray:
+    """`_within` against the mesh (v, f) with its guide samples, in xy tiles when it is large.
+
+    A face within tau of a point has its xy box within tau of the point, so a tile
+    needs only the faces whose box meets its points' box grown by tau, and the answer
+    is the same as against the whole mesh; the tile's structures stay a few hundred
+    MB where a city mesh's whole BVH and KD-tree were over 10 GB.
+    """
+    if len(f) <= _TILE_FACES or not len(points):
+        return _within(points, _surface(v, f, samples, sample_faces), tau, k)
+    lo, hi = _face_xy_bounds(v, f)
+    xy = points[:, :2]
+    plo, span = xy.min(axis=0), np.ptp(xy, axis=0)
+    n_side = max(1, int(np.ceil(np.sqrt(len(f) / _TILE_FACES))))
+    cell = np.floor((xy - plo) / np.maximum(span / n_side, 1e-9)).clip(0, n_side - 1).astype(np.int64)
+    tile = cell[:, 0] * n_side + cell[:, 1]
+    ok = np.zeros(len(points), bool)
+    for t in np.unique(tile):
+        idx = np.flatnonzero(tile == t)
+        blo, bhi = xy[idx].min(axis=0) - tau, xy[idx].max(axis=0) + tau
+        near = ((lo[:, 0] <= bhi[0]) & (hi[:, 0] >= blo[0]) & (lo[:, 1] <= bhi[1]) & (hi[:, 1] >= blo[1]))
+        if not near.any():
+            continue
+        renum = np.cumsum(near) - 1
+        guide = near[sample_faces]
+        surf = _surface(v, f[near], samples[guide], renum[sample_faces[guide]])
+        ok[idx] = _within(points[idx], surf, tau, k)
+    return ok
+
+
 def mesh_accuracy(est_vertices: np.ndarray, est_faces: np.ndarray, ref_vertices: np.ndarray,
                   ref_faces: np.ndarray, tau: float, *, n_samples: int = 200_000, seed: int = 0,
                   region: Callable[[np.ndarray], np.ndarray] | None = None, k: int = 8) -> MeshPRF:
@@ -526,13 +569,14 @@ def mesh_accuracy(est_vertices: np.ndarray, est_faces: np.ndarray, ref_vertices:
     rng = np.random.default_rng(seed)
     se, sfe = sample_surface(ve, fe, int(n_samples), rng)
     sr, sfr = sample_surface(vr, fr, int(n_samples), rng)
-    est_surf, ref_surf = _surface(ve, fe, se, sfe), _surface(vr, fr, sr, sfr)
+    # Each surface's guide points are all its samples, the ones the region cuts too.
+    qe, qr = se, sr
     if region is not None:
-        se, sr = se[_region_mask(region, se)], sr[_region_mask(region, sr)]
-    p = float(_within(se, ref_surf, tau, k).mean()) if len(se) else math.nan
-    r = float(_within(sr, est_surf, tau, k).mean()) if len(sr) else math.nan
+        qe, qr = se[_region_mask(region, se)], sr[_region_mask(region, sr)]
+    p = float(_within_mesh(qe, vr, fr, sr, sfr, tau, k).mean()) if len(qe) else math.nan
+    r = float(_within_mesh(qr, ve, fe, se, sfe, tau, k).mean()) if len(qr) else math.nan
     f = 0.0 if (p == 0 or r == 0) else 2 * p * r / (p + r)
-    return MeshPRF(p, r, float(f), tau, int(len(se)), int(len(sr)))
+    return MeshPRF(p, r, float(f), tau, int(len(qe)), int(len(qr)))
 
 
 def _region_mask(region: Callable[[np.ndarray], np.ndarray], pts: np.ndarray) -> np.ndarray:
