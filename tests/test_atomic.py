@@ -60,3 +60,17 @@ def test_write_json_handles_numpy(tmp_path):
 
     write_json(tmp_path / "a.json", {"a": np.float32(1.5), "b": np.arange(3)})
     assert json.loads((tmp_path / "a.json").read_text()) == {"a": 1.5, "b": [0, 1, 2]}
+
+
+def test_scratch_dir_is_removed_after_use_and_swept_after_a_kill(tmp_path):
+    from crossview.io.atomic import remove_stale_temporaries, scratch_dir
+
+    with pytest.raises(RuntimeError):
+        with scratch_dir(tmp_path, "points") as d:
+            (d / "xyz.npy").write_bytes(b"x")
+            raise RuntimeError("task failed")
+    assert list(tmp_path.iterdir()) == []
+    with scratch_dir(tmp_path, "points") as d:
+        (d / "xyz.npy").write_bytes(b"x")
+        # What a killed run leaves behind carries the temporary pattern the next run sweeps.
+        assert remove_stale_temporaries(tmp_path) == 1 and not d.exists()
