@@ -16,10 +16,13 @@ from crossview.workspace import Workspace
 
 @pytest.fixture(scope="module")
 def small_ws(tmp_path_factory):
-    world = cache_root() / "small-0" / "world"
-    if not (world / "truth" / "synth.json").exists():
-        pytest.skip("small bench world not generated (crossview bench register --scene small)")
     from crossview.synthetic import isolated
+    from crossview.synthetic.generate import is_current
+
+    world = cache_root() / "small-0" / "world"
+    # A cache made by a video-free bench (satellite, mesh) has no drive, GPS or video yet.
+    if not is_current(world, "small", 0, video=isolated.needs_video("register")):
+        pytest.skip("small bench world with its video not generated (crossview bench register --scene small)")
 
     root = tmp_path_factory.mktemp("reg") / "ws"
     for part in ("inputs", "truth"):
