@@ -17,21 +17,15 @@ from crossview.mesh.prepare import RayPoints
 _FIELDS = ("xyz", "source", "vis_offsets", "vis_ids", "vertical")
 
 
-def save_points(points: RayPoints, folder: Path) -> Path:
-    folder = Path(folder)
+def save_points(points: RayPoints, folder: Path) -> None:
     for name in _FIELDS:
-        np.save(folder / f"{name}.npy", getattr(points, name), allow_pickle=False)
-    return folder
-
-
-def load_points(folder: Path, mmap: bool = True) -> RayPoints:
-    mode = "r" if mmap else None
-    return RayPoints(*(np.load(Path(folder) / f"{name}.npy", mmap_mode=mode, allow_pickle=False)
-                       for name in _FIELDS))
+        np.save(Path(folder) / f"{name}.npy", getattr(points, name), allow_pickle=False)
 
 
 def load_subset(folder: Path, ids: np.ndarray) -> RayPoints:
     """The rows `ids` of the stored points, read through a memory map (only their pages)."""
-    sub = load_points(folder).subset(ids)
+    stored = RayPoints(*(np.load(Path(folder) / f"{name}.npy", mmap_mode="r", allow_pickle=False)
+                         for name in _FIELDS))
+    sub = stored.subset(ids)
     # Fancy indexing of a memmap already copies; the arrays are plain, the file closable.
     return RayPoints(*(np.asarray(getattr(sub, name)) for name in _FIELDS))
