@@ -219,6 +219,20 @@ class RegistrationConfig(_Section):
     h_fraction: float = Field(0.01, gt=0, description="Eq. 4: h = boundary points / 100")
     pose_prior_sigma_m: float = Field(0.5, gt=0, description="pose-refinement BA prior")
     icp_baseline: bool = True
+    road_match: bool = Field(True, description="refine the cameras' plan position by matching the road they filmed "
+                             "against the orthophoto (needs the frames and satellite/pan_ortho.tif or ortho.tif)")
+    road_window_m: float = Field(60.0, gt=0, description="path length of one road mosaic (first pass)")
+    road_passes: int = Field(2, ge=1, le=5, description="road-match passes, each on the previous one's poses with "
+                             "2/3 of its window and 5/8 of its search range")
+    road_search_m: float = Field(4.0, gt=0, le=20, description="+- plan shift searched per mosaic")
+    road_min_ncc: float = Field(0.3, ge=-1, le=1, description="a mosaic's correlation peak below this is not used")
+    road_frame_stride: int = Field(3, ge=1, description="every n-th trajectory row is projected onto the road")
+    road_prior_boundary_m: float = Field(0.3, gt=0, description="expected plan error of a building-boundary "
+                                         "answer: the road match's weight against it")
+    road_prior_other_m: float = Field(2.0, gt=0, description="the same for the GPS + ICP and weak boundary answers")
+    road_heights: bool = Field(True, description="after the road match, each camera camera_height_m above the "
+                               "DSM's road under it")
+    road_height_sigma_m: float = Field(25.0, gt=0, description="arc-length scale of the smoothed road heights")
     blend_sigma_m: float = Field(25.0, gt=0, description="arc-length scale of the per-camera transform blend")
     refit_rounds: int = Field(2, ge=1, le=10, description="re-fits of every segment from the path warp")
     anchor_max_error_m: float = Field(1.0, gt=0, description="mean boundary distance above which a segment is no anchor")

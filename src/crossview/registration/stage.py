@@ -2,8 +2,9 @@
 
 over-view buildings (DSM top-hat, NDVI) ─┐
 ground façade segments (levelled, metric) ┴─► building-boundary registration
-(`boundary`: search, MRF, warp, vertical) ─► cameras, dense points (via the camera that
-saw each first) ─► pose-prior BA ─► fusion; ICP from the same coarse start beside it.
+(`boundary`: search, MRF, warp, vertical) ─► road match against the orthophoto (plan) ─►
+cameras, dense points (via the camera that saw each first) ─► pose-prior BA ─► fusion;
+ICP from the same coarse start beside it.
 
 With gps.csv the local search is confined to `gps_search_radius_m` and
 `gps_max_rotation_deg` around where the GPS track puts each segment: the seed's
@@ -247,6 +248,119 @@ def _facades(inp: Inputs, gps_sim: Sim3 | None, cfg, rep, log, path) -> Facades:
                    arc_length(cq[:, :2]), point_frame)
 
 
+def _ortho_grey(ws):
+    """The orthophoto as one grey band (the panchromatic one when there is one), NaN nodata."""
+    from crossview.io.raster import read_raster
+
+    for name in ("pan_ortho.tif", "ortho.tif"):
+        path = ws.satellite(name)
+        if path.exists():
+            r = read_raster(path)
+            bands = np.asarray(r.data, np.float64).reshape(r.count, *r.data.shape[-2:])
+            g = bands[0] if r.count == 1 else bands[:min(3, r.count)].mean(axis=0)
+            bad = ~np.isfinite(g)
+            if r.nodata is not None and np.isfinite(r.nodata):
+                bad |= (bands[:min(3, r.count)] == r.nodata).all(axis=0)
+            g[bad] = np.nan
+            return g, r.transform, path
+    return None
+
+
+def _row_frames(ws, stamps: np.ndarray, every: int):
+    """(trajectory row, grey float32) of every `every`-th row, read from the ground inputs;
+    rows are matched to frames by timestamp (the ground stage's trajectory keeps them)."""
+    import cv2
+
+    from crossview.ground.frames import NOMINAL_FPS, iter_frames
+
+    wanted = set(range(0, len(stamps), every))
+    tol = 0.25 / NOMINAL_FPS
+    last = max(wanted)
+    for fr in iter_frames(ws.ground_videos(), ws.ground_frames()):
+        if fr.bgr is None:
+            continue
+        row = int(np.searchsorted(stamps, fr.time - tol))
+        if row < len(stamps) and abs(stamps[row] - fr.time) <= tol and row in wanted:
+            yield row, cv2.cvtColor(fr.bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        if row > last:
+            return
+
+
+def _road_refine(ws, inp: Inputs, frame_sim3: list[Sim3], cfg, rep, log) -> list[Sim3]:
+    """The registered cameras moved in plan by the road-against-orthophoto match
+    (`road_match`); the registration unchanged where it finds nothing."""
+    from crossview.registration import road_match as rm
+
+    why = None
+    ortho = _ortho_grey(ws)
+    cams = {im.camera_id for im in inp.model.images}
+    if ortho is None:
+        why = "no orthophoto"
+    elif not (ws.ground_videos() or ws.ground_frames()):
+        why = "no ground frames"
+    elif len(cams) != 1:
+        why = f"{len(cams)} ground cameras (one is supported)"
+    if why:
+        log.info("registration: road match skipped: %s", why)
+        rep.extra["road_match"] = {"skipped": why}
+        return frame_sim3
+    grey, transform, path = ortho
+    K = inp.model.cameras[cams.pop()]
+    cams_cw = [_wc_under(p, S).inverse() for p, S in zip(inp.poses_wc, frame_sim3)]
+    dsm, dt = inp.dsm, inp.transform
+
+    def dsm_at(e, n):
+        c = np.floor((e - dt.c) / dt.a).astype(np.int64)
+        r = np.floor((n - dt.f) / dt.e).astype(np.int64)
+        ok = (r >= 0) & (r < dsm.shape[0]) & (c >= 0) & (c < dsm.shape[1])
+        out = np.full(len(e), np.nan)
+        out[ok] = dsm[r[ok], c[ok]]
+        return out
+
+    # A boundary answer that passed its checks is good to decimetres, a GPS + ICP one to
+    # metres: the windows' shifts weigh against each by the ratio of the variances
+    # (medium bench, boundary answer 0.22 m in plan: 0.29-0.38 m with the GPS + ICP weight)
+    trusted = rep.counts.get("method") == "building boundaries"
+    pw = rm.prior_weight(cfg.road_prior_boundary_m if trusted else cfg.road_prior_other_m)
+    passes = []
+    for k in range(cfg.road_passes):
+        w = cfg.road_window_m * (2 / 3) ** k
+        passes.append(rm.RoadParams(camera_height_m=cfg.camera_height_m, window_m=w, step_m=w / 2,
+                                    blend_sigma_m=w * 2 / 3, search_m=cfg.road_search_m * (5 / 8) ** k,
+                                    min_ncc=cfg.road_min_ncc, prior_weight=pw))
+    stamps = np.asarray(inp.stamps, np.float64)
+    res = rm.match_road(lambda: _row_frames(ws, stamps, cfg.road_frame_stride), cams_cw, K, grey, transform,
+                        dsm_at, passes)
+    corr = res.correction_en
+    rms = float(np.sqrt(np.mean(np.sum(corr ** 2, axis=1)))) if len(corr) else 0.0
+    log.info("registration: road match on %s: %d stretches in the last of %d passes (%d tried), plan "
+             "correction %.2f m RMS", path.name, len(res.windows), len(passes), res.tried, rms)
+    rep.counts.update(road_windows=res.tried, road_windows_used=len(res.windows),
+                      road_correction_rms_m=round(rms, 3))
+    rep.extra["road_match"] = {"orthophoto": path.name, "prior_weight": round(pw, 4), "windows": [
+        {"s_m": round(w.s_m, 1), "shift_m": [round(float(v), 3) for v in w.shift_en], "ncc": round(w.ncc, 3),
+         "cells": w.cells} for w in res.windows]}
+    return [Sim3(np.eye(3), np.array([c[0], c[1], 0.0])).compose(S) for c, S in zip(corr, frame_sim3)]
+
+
+def _road_heights(poses_utm: list[SE3], cfg, inp: Inputs, rep, log) -> np.ndarray | None:
+    """Per trajectory row, the height that puts the camera `camera_height_m` above the
+    DSM's road under it (after the road match has placed it in plan), or None. Applied
+    after the pose-prior BA: on the medium city the BA, held by 1.2 M image observations
+    against one position prior per camera, put back most of the height drift of the
+    ground model's own shape (camera heights 0.16 m from the truth before it, 0.80 m
+    after it at a 0.5 m prior, 0.52 m at 0.1 m)."""
+    centres = np.array([p.t for p in poses_utm])
+    try:
+        vfit = vertical.road_height_offsets(centres, arc_length(centres[:, :2]), inp.dsm, inp.transform,
+                                            cfg.camera_height_m, cfg.road_height_sigma_m)
+    except ValueError as e:
+        log.warning("registration: road heights skipped: %s", e)
+        return None
+    rep.counts.update(road_height_cameras=vfit.points_used,
+                      road_height_offset_rms_m=round(float(np.sqrt(np.mean(vfit.offset ** 2))), 3))
+    return vfit.offset
+
 def run(ctx) -> None:
     ws, cfg, rep, log = ctx.ws, ctx.cfg.registration, ctx.report, ctx.log
     with rep.phase("read"):
@@ -347,6 +461,9 @@ def run(ctx) -> None:
                         "rests on too little evidence, check it", len(matched), cfg.min_matched_segments)
             rep.counts["method"] = "building boundaries (weak: too few façade segments)"
     point_frame = fac.point_frame
+    if cfg.road_match:
+        with rep.phase("road_match"):
+            frame_sim3 = _road_refine(ws, inp, frame_sim3, cfg, rep, log)
 
     with rep.phase("apply"):
         reg_xyz, reg_n = boundary.apply_per_frame(xyz, inp.ground.normals, point_frame, frame_sim3)
@@ -384,6 +501,18 @@ def run(ctx) -> None:
                                                            corrections[int(f)])
             rep.counts["pose_refinement_observations"] = refined.observations
         rep.extra["pose_refinement"] = refined.reason
+
+    if cfg.road_match and cfg.road_heights and rep.counts.get("road_windows_used", 0):
+        with rep.phase("road_heights"):
+            dz = _road_heights(poses_utm, cfg, inp, rep, log)
+        if dz is not None:
+            reg_xyz[:, 2] += dz[point_frame]
+            poses_utm = [SE3(p.R, p.t + np.array([0.0, 0.0, d])) for p, d in zip(poses_utm, dz)]
+            for im, f in zip(inp.model.images, image_frame):
+                lift = Sim3(np.eye(3), np.array([0.0, 0.0, float(dz[f])]))
+                image_sims[im.image_id] = lift.compose(image_sims[im.image_id])
+                if refined.poses is not None and im.image_id in refined.poses:
+                    refined.poses[im.image_id] = _cw_under(refined.poses[im.image_id], lift)
 
     registered = PointCloud(reg_xyz, inp.ground.rgb, None if reg_n is None else reg_n.astype(np.float32),
                             np.full(len(reg_xyz), SOURCE_GROUND, np.uint8), inp.ground.visibility)

@@ -141,3 +141,45 @@ def fit_path_heights(ground_map: np.ndarray, point_camera: np.ndarray, camera_s:
         if log is not None:
             log.warning("%s; heights from a DTM interpolated from the DSM's terrain cells instead", e)
         return vertical_offsets(ground_map, point_camera, camera_s, dtm, camera_s, sigma_m), "interpolated terrain"
+
+
+def road_height_offsets(centres: np.ndarray, camera_s: np.ndarray, dsm: np.ndarray, transform,
+                        camera_height_m: float, sigma_m: float, radius_m: float = 1.5,
+                        max_spread_m: float = 0.5, bin_m: float = 2.0) -> VerticalFit:
+    """Per-camera height offsets that put each camera `camera_height_m` above the DSM's
+    road right under it. Needs cameras placed in plan to about a metre (the road match):
+    the street under a car is flat across that, and the DSM is right there to a
+    decimetre even where the top-hat finds no terrain (a street between tall blocks).
+    Per camera the median of the valid cells within `radius_m` (a lower quantile would
+    follow the DSM's noise down: 0.2 m on the medium bench), skipped when their
+    interquartile range exceeds `max_spread_m` (a kerb, a tree crown over the road); medians per `bin_m` of arc length, outlying bins removed
+    against a first smooth pass, smoothed over `sigma_m`. Raises ValueError when no
+    camera has a road cell under it."""
+    H, W = dsm.shape
+    R = max(1, int(np.ceil(radius_m / abs(transform.a))))
+    col = np.floor((centres[:, 0] - transform.c) / transform.a).astype(np.int64)
+    row = np.floor((centres[:, 1] - transform.f) / transform.e).astype(np.int64)
+    dz = np.full(len(centres), np.nan)
+    for k in range(len(centres)):
+        r, c = row[k], col[k]
+        blk = dsm[max(r - R, 0):max(r + R + 1, 0), max(c - R, 0):max(c + R + 1, 0)]
+        v = blk[np.isfinite(blk)]
+        if len(v) < 3:
+            continue
+        lo, med, hi = np.percentile(v, [25, 50, 75])
+        if hi - lo <= max_spread_m:
+            dz[k] = med + camera_height_m - centres[k, 2]
+    ok = np.flatnonzero(np.isfinite(dz))
+    if len(ok) == 0:
+        raise ValueError("no DSM road cell under any camera")
+    s = np.asarray(camera_s, np.float64)
+    key = np.floor(s[ok] / bin_m).astype(np.int64)
+    _, start, count = np.unique(key, return_index=True, return_counts=True)   # s increases along rows
+    med = np.array([np.median(dz[ok[a:a + n]]) for a, n in zip(start, count)])
+    bs = np.array([np.mean(s[ok[a:a + n]]) for a, n in zip(start, count)])
+    mass = count.astype(np.float64)
+    resid = med - smooth_along(bs, bs, med, mass, sigma_m)
+    mad = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
+    keep = np.abs(resid) <= max(3.0 * mad, 0.2)
+    return VerticalFit(smooth_along(s, bs[keep], med[keep], mass[keep], sigma_m), bs[keep], med[keep],
+                       int(mass[keep].sum()))
