@@ -77,7 +77,7 @@ def test_a_shifted_drive_is_moved_back(scene):
     cams = _shifted(truth, shift)
     assert np.allclose(cams[0].center[:2] - truth[0].center[:2], shift)
     p = rm.RoadParams(window_m=60, step_m=30, min_cells=500)
-    res = rm.match_road(lambda: enumerate(frames), cams, K, ortho, ORIGIN, lambda e, n: np.full(len(e), np.nan), p)
+    res = rm.match_road(lambda: enumerate(frames), cams, K, ortho, ORIGIN, lambda e, n: np.full(len(e), np.nan), [p])
     assert len(res.windows) >= 3
     # every stretch sees the shift; the blended correction undoes it to a fraction of a cell
     err = shift + res.correction_en
@@ -97,7 +97,7 @@ def test_a_road_uniform_along_itself_fixes_only_the_cross_track_position(scene):
     east_leg = truth[:120]                      # the first leg runs east: the stripes run along it
     frames = [_render(stripes, K, c) for c in east_leg]
     res = rm.match_road(lambda: enumerate(frames), _shifted(east_leg, (1.0, -0.8)), K, stripes, ORIGIN,
-                        lambda e, n: np.full(len(e), np.nan), rm.RoadParams(window_m=60, step_m=30, min_cells=500))
+                        lambda e, n: np.full(len(e), np.nan), [rm.RoadParams(window_m=60, step_m=30, min_cells=500)])
     assert res.windows
     assert all(w.info[1, 1] > 100 * w.info[0, 0] for w in res.windows)
     c = res.correction_en
@@ -109,7 +109,7 @@ def test_no_texture_leaves_the_registration_alone(scene):
     _, truth, _ = scene
     flat = [np.full((K.height, K.width), 120, np.float32) for _ in truth]
     res = rm.match_road(lambda: enumerate(flat), _shifted(truth, (1.0, 1.0)), K, np.full((400, 400), 120.0), ORIGIN,
-                        lambda e, n: np.full(len(e), np.nan), rm.RoadParams(window_m=60, step_m=30, min_cells=500))
+                        lambda e, n: np.full(len(e), np.nan), [rm.RoadParams(window_m=60, step_m=30, min_cells=500)])
     assert res.windows == []
     assert np.all(res.correction_en == 0)
 

@@ -61,7 +61,6 @@ class WindowMatch:
     shift_en: np.ndarray             # (2,) metres the cameras move (east, north)
     info: np.ndarray                 # (2, 2) information of the shift, per m^2
     ncc: float
-    ncc_at_zero: float
     cells: int
 
 
@@ -122,7 +121,6 @@ def _ncc_surface(mosaic: np.ndarray, valid: np.ndarray, ortho: np.ndarray, r0: i
                  ) -> np.ndarray:
     """NCC of the mosaic (placed at r0, c0) against the orthophoto moved by every (dr, dc)
     within radius; NaN where the overlap is too small."""
-    h, w = mosaic.shape
     H, W = ortho.shape
     S = np.full((2 * radius + 1, 2 * radius + 1), np.nan)
     m = mosaic[valid]
@@ -184,10 +182,10 @@ def match_window(flat: np.ndarray, vals: np.ndarray, ortho: np.ndarray, ortho_tr
     if len(flat) == 0:
         return None
     u, inv = np.unique(flat, return_inverse=True)
-    mean = np.bincount(inv, weights=vals) / np.bincount(inv)
-    rows, cols = u // W, u % W
     if len(u) < p.min_cells:
         return None
+    mean = np.bincount(inv, weights=vals) / np.bincount(inv)
+    rows, cols = u // W, u % W
     r0, c0 = rows.min(), cols.min()
     mosaic = np.full((rows.max() - r0 + 1, cols.max() - c0 + 1), np.nan)
     mosaic[rows - r0, cols - c0] = mean
@@ -204,7 +202,7 @@ def match_window(flat: np.ndarray, vals: np.ndarray, ortho: np.ndarray, ortho_tr
     J = np.diag([1.0 / ortho_transform.a, 1.0 / ortho_transform.e])  # d(dc, dr) / d(east, north)
     info_cr = info_rc[::-1, ::-1]
     info_en = J.T @ info_cr @ J * len(u) / 1000.0
-    return WindowMatch(s_m, shift, info_en, ncc, float(S[radius, radius]), int(len(u)))
+    return WindowMatch(s_m, shift, info_en, ncc, int(len(u)))
 
 
 def blend_corrections(s_frames: np.ndarray, windows: list[WindowMatch], p: RoadParams) -> np.ndarray:
@@ -275,7 +273,7 @@ def moved(cams_cw: list[SE3], correction_en: np.ndarray) -> list[SE3]:
 
 
 def match_road(frames, cams_cw: list[SE3], K: Intrinsics, ortho: np.ndarray, ortho_transform, dsm_at,
-               passes) -> RoadMatch:
+               passes: list[RoadParams]) -> RoadMatch:
     """frames(): a fresh iterator of (trajectory row, grey float32 image) in row order (any
     subset of the rows); cams_cw: every row's cam_from_world in the orthophoto's CRS
     (registered); passes: one RoadParams per pass, each on the poses the previous one
@@ -283,8 +281,6 @@ def match_road(frames, cams_cw: list[SE3], K: Intrinsics, ortho: np.ndarray, ort
     how it changes along the path: the mosaic of a stretch whose error varies is blurred).
     Returns the summed per-row plan correction, the last pass's windows and the count
     of windows tried over all passes."""
-    if isinstance(passes, RoadParams):
-        passes = [passes]
     total = np.zeros((len(cams_cw), 2))
     tried = 0
     last: list[WindowMatch] = []

@@ -307,16 +307,6 @@ def _road_refine(ws, inp: Inputs, frame_sim3: list[Sim3], cfg, rep, log) -> list
     grey, transform, path = ortho
     K = inp.model.cameras[cams.pop()]
     cams_cw = [_wc_under(p, S).inverse() for p, S in zip(inp.poses_wc, frame_sim3)]
-    dsm, dt = inp.dsm, inp.transform
-
-    def dsm_at(e, n):
-        c = np.floor((e - dt.c) / dt.a).astype(np.int64)
-        r = np.floor((n - dt.f) / dt.e).astype(np.int64)
-        ok = (r >= 0) & (r < dsm.shape[0]) & (c >= 0) & (c < dsm.shape[1])
-        out = np.full(len(e), np.nan)
-        out[ok] = dsm[r[ok], c[ok]]
-        return out
-
     # A boundary answer that passed its checks is good to decimetres, a GPS + ICP one to
     # metres: the windows' shifts weigh against each by the ratio of the variances
     # (medium bench, boundary answer 0.22 m in plan: 0.29-0.38 m with the GPS + ICP weight)
@@ -330,7 +320,7 @@ def _road_refine(ws, inp: Inputs, frame_sim3: list[Sim3], cfg, rep, log) -> list
                                     min_ncc=cfg.road_min_ncc, prior_weight=pw))
     stamps = np.asarray(inp.stamps, np.float64)
     res = rm.match_road(lambda: _row_frames(ws, stamps, cfg.road_frame_stride), cams_cw, K, grey, transform,
-                        dsm_at, passes)
+                        vertical.nearest_height(inp.dsm, inp.transform), passes)
     corr = res.correction_en
     rms = float(np.sqrt(np.mean(np.sum(corr ** 2, axis=1)))) if len(corr) else 0.0
     log.info("registration: road match on %s: %d stretches in the last of %d passes (%d tried), plan "
@@ -360,6 +350,7 @@ def _road_heights(poses_utm: list[SE3], cfg, inp: Inputs, rep, log) -> np.ndarra
     rep.counts.update(road_height_cameras=vfit.points_used,
                       road_height_offset_rms_m=round(float(np.sqrt(np.mean(vfit.offset ** 2))), 3))
     return vfit.offset
+
 
 def run(ctx) -> None:
     ws, cfg, rep, log = ctx.ws, ctx.cfg.registration, ctx.report, ctx.log

@@ -143,6 +143,24 @@ def fit_path_heights(ground_map: np.ndarray, point_camera: np.ndarray, camera_s:
         return vertical_offsets(ground_map, point_camera, camera_s, dtm, camera_s, sigma_m), "interpolated terrain"
 
 
+def cell_index(transform, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, col) of the north-up grid cell holding each map point (may be outside the grid)."""
+    col = np.floor((np.asarray(x) - transform.c) / transform.a).astype(np.int64)
+    row = np.floor((np.asarray(y) - transform.f) / transform.e).astype(np.int64)
+    return row, col
+
+
+def nearest_height(dsm: np.ndarray, transform):
+    """f(x, y) -> the DSM cell's height under each map point, NaN outside the grid."""
+    def at(x, y):
+        r, c = cell_index(transform, x, y)
+        ok = (r >= 0) & (r < dsm.shape[0]) & (c >= 0) & (c < dsm.shape[1])
+        out = np.full(len(r), np.nan)
+        out[ok] = dsm[r[ok], c[ok]]
+        return out
+    return at
+
+
 def road_height_offsets(centres: np.ndarray, camera_s: np.ndarray, dsm: np.ndarray, transform,
                         camera_height_m: float, sigma_m: float, radius_m: float = 1.5,
                         max_spread_m: float = 0.5, bin_m: float = 2.0) -> VerticalFit:
@@ -152,13 +170,12 @@ def road_height_offsets(centres: np.ndarray, camera_s: np.ndarray, dsm: np.ndarr
     decimetre even where the top-hat finds no terrain (a street between tall blocks).
     Per camera the median of the valid cells within `radius_m` (a lower quantile would
     follow the DSM's noise down: 0.2 m on the medium bench), skipped when their
-    interquartile range exceeds `max_spread_m` (a kerb, a tree crown over the road); medians per `bin_m` of arc length, outlying bins removed
-    against a first smooth pass, smoothed over `sigma_m`. Raises ValueError when no
-    camera has a road cell under it."""
-    H, W = dsm.shape
+    interquartile range exceeds `max_spread_m` (a kerb, a tree crown over the road);
+    medians per `bin_m` of arc length, outlying bins removed against a first smooth
+    pass, smoothed over `sigma_m`. Raises ValueError when no camera has a road cell
+    under it."""
     R = max(1, int(np.ceil(radius_m / abs(transform.a))))
-    col = np.floor((centres[:, 0] - transform.c) / transform.a).astype(np.int64)
-    row = np.floor((centres[:, 1] - transform.f) / transform.e).astype(np.int64)
+    row, col = cell_index(transform, centres[:, 0], centres[:, 1])
     dz = np.full(len(centres), np.nan)
     for k in range(len(centres)):
         r, c = row[k], col[k]
