@@ -303,12 +303,14 @@ class TextureConfig(_Section):
     min_visible_fraction: float = Field(0.75, gt=0, le=1, description="a view is a candidate for a face it sees this much of")
     max_candidates: int = Field(8, ge=1, le=64, description="best views per face kept for the MRF")
     outlier_sigma: float = Field(30.0, gt=0, description="photo-consistency: colour scale (8-bit) of the mean-shift")
-    adjustment_smoothness: float = Field(0.1, gt=0, description="global adjustment: weight of the in-patch smoothness")
+    adjustment_smoothness: float = Field(0.001, gt=0, description="global adjustment: weight of the in-patch smoothness")
     poisson_strip_px: int = Field(8, ge=2, le=256, description="width of the border strip of the local Poisson editing")
     max_face_edge_m: float | None = Field(4.0, gt=0, description="longer faces are split before texturing (None: never)")
     blend_views: int = Field(4, ge=1, le=16, description="texels inside a face: weighted mean of this many consistent "
                              "views (1: the selected view only, the base method)")
     blend_min_fraction: float = Field(0.9, gt=0, le=1, description="an extra blended view sees this much of the face")
+    harmonise_exposure: bool = Field(True, description="bring every ground frame's texels to the exposure the "
+                                     "frames seeing the face have on average (auto-exposure drift)")
 
 
 class EvaluationConfig(_Section):

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from crossview.colour import srgb_encode
 from crossview.geometry.pinhole import Intrinsics
 from crossview.geometry.transforms import SE3
 from crossview.synthetic.render import AlbedoFn, Lighting, RayCaster, shade
@@ -72,8 +73,7 @@ class Exposure:
 def to_bgr8(rad: np.ndarray, gain: float, rng: np.random.Generator, vignette: np.ndarray) -> np.ndarray:
     x = rad * gain * vignette[..., None]
     x = x + rng.normal(0, 1, x.shape).astype(np.float32) * (0.004 + 0.012 * np.sqrt(np.clip(x, 0, None)))
-    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.clip(x, 0.0031308, None), 1 / 2.4) - 0.055)
-    return np.clip(srgb * 255 + 0.5, 0, 255).astype(np.uint8)[..., ::-1].copy()
+    return np.clip(srgb_encode(x) * 255 + 0.5, 0, 255).astype(np.uint8)[..., ::-1].copy()
 
 
 def vignetting(K: Intrinsics, strength: float = 0.25) -> np.ndarray:

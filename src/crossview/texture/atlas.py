@@ -21,6 +21,7 @@ from functools import cached_property
 
 import numpy as np
 
+from crossview.colour import scale_8bit
 from crossview.texture.raster import rasterize, sample_image
 from crossview.texture.selection import UNLABELLED
 
@@ -179,14 +180,20 @@ def patches_by_label(at: Atlas) -> dict[int, list[Patch]]:
 
 
 def cut_charts(at: Atlas, patches: list[Patch], image: np.ndarray, raw: np.ndarray, raw_project,
-               vertices: np.ndarray, faces: np.ndarray) -> None:
+               vertices: np.ndarray, faces: np.ndarray, exposure=None) -> None:
     """Write the charts `patches` (of one view) into the pages: the crop of the
     undistorted `image`, and each inside texel sampled from the recorded frame `raw`
-    at `raw_project(X)` (pixels) of its 3D point."""
+    at `raw_project(X)` (pixels) of its 3D point. `exposure` (texture.exposure.Exposure):
+    inside texels are brought to their faces' target level, the padding by the patch's median."""
     import cv2
 
     for p in patches:
         c = crop(image, p.origin, p.size)
+        k = None
+        if exposure is not None and p.texels is not None and len(p.texels):
+            k = exposure.texel_factor(p.label, p.verts[p.local_faces(faces)[p.texel_face]], p.texel_bary)
+            c = scale_8bit(c.reshape(-1, 3), np.full(c.shape[0] * c.shape[1], np.median(k))).reshape(c.shape)
+            c = np.rint(c).astype(np.uint8)
         h, w = p.chart_shape
         if p.scale < 1.0:
             c = cv2.resize(c, (w, h), interpolation=cv2.INTER_AREA)
@@ -197,6 +204,8 @@ def cut_charts(at: Atlas, patches: list[Patch], image: np.ndarray, raw: np.ndarr
             tri = vertices[p.verts][p.local_faces(faces)[p.texel_face]]
             X = np.einsum("nk,nkc->nc", p.texel_bary, tri)
             col = sample_image(raw, raw_project(X), cubic=True)
+            if k is not None:
+                col = scale_8bit(col, k)
             page.reshape(-1, 3)[p.texels] = np.clip(np.rint(col), 0, 255).astype(np.uint8)
 
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from crossview.colour import scale_8bit
 from crossview.texture.raster import sample_image
 
 
@@ -70,8 +71,10 @@ class Blender:
     ones `atlas.cut_charts` wrote), the extra views through `add`; `write` puts the
     means into the pages. Memory: 16 bytes per inside texel of the blended faces."""
 
-    def __init__(self, at, faces: np.ndarray, vertices: np.ndarray, patch_of: np.ndarray, bs: BlendSet):
+    def __init__(self, at, faces: np.ndarray, vertices: np.ndarray, patch_of: np.ndarray, bs: BlendSet,
+                 exposure=None):
         self.at, self.faces, self.vertices, self.patch_of, self.bs = at, faces, vertices, patch_of, bs
+        self.exposure = exposure
         blended = np.zeros(len(faces), bool)
         blended[bs.face] = True
         self.blended = blended
@@ -120,7 +123,7 @@ class Blender:
         w_face = np.zeros(len(self.faces), np.float32)
         w_face[self.bs.face[a:b]] = self.bs.weight[a:b]
         H, W = raw.shape[:2]
-        parts, pts = [], []
+        parts, pts, gains = [], [], []
         for k in np.unique(self.patch_of[self.bs.face[a:b]]):
             k = int(k)
             if k not in self.mask:
@@ -131,12 +134,17 @@ class Blender:
             if sub.size:
                 parts.append((k, sub, w[sub]))
                 pts.append(self._points(k, sub))
+                if self.exposure is not None:
+                    gains.append(self.exposure.texel_factor(view, p.verts[self.local[k][sub]],
+                                                            p.texel_bary[self.mask[k]][sub]))
         if not parts:
             return
         px = raw_project(np.vstack(pts))
         inside = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] <= W - 1) & (px[:, 1] <= H - 1)
         inside &= np.isfinite(px).all(axis=1)
         col = sample_image(raw, np.where(inside[:, None], px, 0.0), cubic=True)
+        if gains:
+            col = scale_8bit(col, np.concatenate(gains))
         o = 0
         for k, sub, w in parts:
             n = len(sub)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from crossview.colour import scale_8bit
 from crossview.errors import InputError
 from crossview.geometry.geodesy import LocalFrame
 from crossview.geometry.pinhole import PinholeCamera
@@ -20,7 +21,8 @@ from crossview.texture import export
 from crossview.texture.subdivide import subdivide_long_faces
 from crossview.texture.sources import iter_frames, read_ortho, select_ground_views
 from crossview.texture.texturing import TextureParams, build_texture, select_views
-from crossview.texture.views import fit_colour_map, gradient_magnitude
+from crossview.texture.exposure import harmonise
+from crossview.texture.views import ORTHO, fit_colour_map, gradient_magnitude
 from crossview.texture.visibility import Candidates, first_hits, observe
 
 ORTHO_INDEX = 0
@@ -94,6 +96,14 @@ def texture_workspace(ws, params: TextureParams, cfg, rep, log) -> dict:
     if not len(cand):
         raise InputError("no face of the mesh is visible in any view (cameras and mesh in different places?)",
                          ws.mesh("mesh.ply"))
+    expo = None
+    if cfg.harmonise_exposure:
+        with rep.phase("exposure"):
+            is_ground = np.array([k != ORTHO for k in kinds], bool)
+            expo = harmonise(cand, is_ground, F, len(V))
+            g = is_ground[cand.view]
+            # the outlier test and the orthophoto's fit then compare colours at one level
+            cand.colour[g] = scale_8bit(cand.colour[g], expo.observation_factor(cand.face[g], cand.view[g]))
     with rep.phase("ortho_colours"):
         gain, offset = _fit_ortho_colours(cand)
         o = cand.view == ORTHO_INDEX
@@ -124,7 +134,7 @@ def texture_workspace(ws, params: TextureParams, cfg, rep, log) -> dict:
         yield from prefetch(decoded())
 
     with rep.phase("patches_adjust_atlas"):
-        tex = build_texture(V, F, sel, views, images, params)
+        tex = build_texture(V, F, sel, views, images, params, expo)
     with rep.phase("write"):
         out = ws.stage_dir("texture")
         (out / "textures").mkdir(parents=True, exist_ok=True)
@@ -147,6 +157,11 @@ def texture_workspace(ws, params: TextureParams, cfg, rep, log) -> dict:
               "views_broken": len(gv.broken), "broken": gv.broken[:20],
               "ortho_size": [ortho.view.width, ortho.view.height], "ortho_native_gsd_m": ortho.native_gsd,
               "ortho_gain": gain.tolist(), "ortho_offset": offset.tolist()}
+    if expo is not None:
+        e = expo.log_gain[np.isfinite(expo.log_gain)]
+        counts["exposure_views"] = int(len(e))
+        counts["exposure_gain_p5_p95"] = np.exp(np.percentile(e, [5, 95]) - np.median(e)).round(3).tolist() \
+            if len(e) else []
     counts.update(sel.counts)
     counts.update(tex.counts)
     return counts

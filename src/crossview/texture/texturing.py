@@ -30,7 +30,7 @@ class TextureParams:
     min_visible_fraction: float = 0.75
     max_candidates: int = 8
     outlier_sigma: float = 30.0
-    adjustment_smoothness: float = 0.1
+    adjustment_smoothness: float = 0.001
     poisson_strip_px: int = 16
     blend_views: int = 4
     blend_min_fraction: float = 0.9
@@ -100,10 +100,11 @@ ImageSource = Callable[[list[int]], Iterable[tuple[int, np.ndarray, np.ndarray, 
 
 
 def build_texture(vertices: np.ndarray, faces: np.ndarray, sel: Selection, views: list, images: ImageSource,
-                  p: TextureParams) -> Texture:
+                  p: TextureParams, exposure=None) -> Texture:
     """Patches cut from the views' images, seams levelled globally and locally, in pages.
 
-    `images(labels)` yields (label, undistorted RGB, recorded RGB, X -> recorded pixels)."""
+    `images(labels)` yields (label, undistorted RGB, recorded RGB, X -> recorded pixels);
+    `exposure` (texture.exposure.Exposure) brings every sample to its face's target level."""
     import time
 
     t0 = time.perf_counter()
@@ -123,7 +124,7 @@ def build_texture(vertices: np.ndarray, faces: np.ndarray, sel: Selection, views
     atlas.rasterize_charts(at, faces)
     lap("pack_raster")
     used = sorted({pt.label for pt in patches if pt.label != UNLABELLED})
-    blender = Blender(at, faces, vertices, patch_of, sel.blend) if sel.blend is not None and len(sel.blend) else None
+    blender = Blender(at, faces, vertices, patch_of, sel.blend, exposure) if sel.blend is not None and len(sel.blend) else None
     extra = blender.views() - set(used) if blender else set()
     of_label = atlas.patches_by_label(at)
     for lab, img, raw, raw_project in images(sorted(set(used) | extra)):
@@ -131,7 +132,7 @@ def build_texture(vertices: np.ndarray, faces: np.ndarray, sel: Selection, views
         # by every lookup (the medium city: 65 s of copies)
         raw = np.ascontiguousarray(raw)
         if lab in of_label:
-            atlas.cut_charts(at, of_label[lab], img, raw, raw_project, vertices, faces)
+            atlas.cut_charts(at, of_label[lab], img, raw, raw_project, vertices, faces, exposure)
         if blender:
             blender.add_selected(lab)
             blender.add(lab, raw, raw_project)
