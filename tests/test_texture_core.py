@@ -255,3 +255,23 @@ def test_bicubic_sampling_keeps_more_detail_than_bilinear():
     # on the pixel centres both return the image itself
     ctr = np.stack([x[5:20], np.full(15, 3.0)], axis=1)
     assert np.allclose(sample_image(img, ctr, cubic=True), img[3, 5:20], atol=1e-3)
+
+
+def test_undistorted_canvas_holds_the_whole_barrel_distorted_frame():
+    from crossview.texture.views import Undistorter, ideal
+
+    Kd = Intrinsics(512, 320, 262.7, 262.9, 258.7, 157.4, k1=-0.26, k2=0.075, p1=0.0006, p2=-0.0004)
+    Ki = ideal(Kd)
+    assert Ki.width > 1.2 * Kd.width and Ki.height > 1.2 * Kd.height and not Ki.has_distortion
+    u, v = np.meshgrid(np.arange(0, Kd.width, 7.0), np.arange(0, Kd.height, 7.0))
+    px = np.column_stack([u.ravel(), v.ravel()])
+    ray = Kd.unproject(px)
+    ip = np.column_stack([Ki.fx * ray[:, 0] + Ki.cx, Ki.fy * ray[:, 1] + Ki.cy])
+    assert Ki.in_image(ip).all()                      # every recorded pixel has a place on the canvas
+    und = Undistorter.for_camera(Kd)
+    assert und.valid.shape == (Ki.height, Ki.width) and und.valid.sum() > 1.4 * Kd.width * Kd.height
+    # the canvas pixel of a recorded pixel maps back onto it
+    r, c = np.rint(ip[:, 1]).astype(int), np.rint(ip[:, 0]).astype(int)
+    back = np.column_stack([und.map_x[r, c], und.map_y[r, c]])
+    assert np.abs(back - px).max() < 1.0
+    assert (ideal(K).width, ideal(K).height) == (K.width, K.height)    # no distortion: the frame itself

@@ -82,10 +82,11 @@ def texture_workspace(ws, params: TextureParams, cfg, rep, log) -> dict:
         def undistorted():
             for fi, rgb in iter_frames(ws, gv.frame_index):
                 k = row[fi]
-                if rgb.shape[:2] != (views[k].height, views[k].width):
-                    raise InputError(f"frame {fi} is {rgb.shape[1]}x{rgb.shape[0]}, its camera "
-                                     f"{views[k].width}x{views[k].height}", ws.ground_inputs)
                 und = gv.undistort[gv.camera_of[k - 1]]
+                Kr = und.intrinsics
+                if rgb.shape[:2] != (Kr.height, Kr.width):
+                    raise InputError(f"frame {fi} is {rgb.shape[1]}x{rgb.shape[0]}, its camera "
+                                     f"{Kr.width}x{Kr.height}", ws.ground_inputs)
                 yield k, und(rgb), und.valid
 
         # the next frame is decoded and undistorted while this one is ray cast

@@ -59,28 +59,54 @@ def pixel_directions(K: Intrinsics, step: int = 1, rows: tuple[int, int] | None 
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+MAX_CANVAS_GROWTH = 0.5    # the undistorted canvas extends at most this fraction of the frame per side
+
+
 def ideal(K: Intrinsics) -> Intrinsics:
-    """The same camera without lens distortion: the undistorted image's model."""
-    return Intrinsics(K.width, K.height, K.fx, K.fy, K.cx, K.cy)
+    """The same camera without lens distortion, on a canvas that holds the whole frame.
+
+    With barrel distortion an undistorted image of the frame's own size keeps only its
+    centre (medium city, k1 = -0.26: two thirds of the frame's pixels); the periphery
+    is where the car sees the upper floors it drives past and the road beside it, which
+    then no frame would texture. So the canvas grows to the undistorted frame border."""
+    if not K.has_distortion:
+        return Intrinsics(K.width, K.height, K.fx, K.fy, K.cx, K.cy)
+    t = np.linspace(-0.5, 1.0, 97)[:, None]
+    w, h = K.width, K.height
+    edge = np.vstack([np.hstack([t * w - 0.5 * (1 - t), np.full_like(t, -0.5)]),
+                      np.hstack([t * w - 0.5 * (1 - t), np.full_like(t, h - 0.5)]),
+                      np.hstack([np.full_like(t, -0.5), t * h - 0.5 * (1 - t)]),
+                      np.hstack([np.full_like(t, w - 0.5), t * h - 0.5 * (1 - t)])])
+    edge = np.clip(edge, -0.5, [w - 0.5, h - 0.5])
+    ray = K.unproject(edge)
+    u = K.fx * ray[:, 0] + K.cx
+    v = K.fy * ray[:, 1] + K.cy
+    g = MAX_CANVAS_GROWTH
+    u0 = int(np.floor(max(min(0.0, np.nanmin(u)), -g * w)))
+    v0 = int(np.floor(max(min(0.0, np.nanmin(v)), -g * h)))
+    u1 = int(np.ceil(min(max(w - 1.0, np.nanmax(u)), (1 + g) * w)))
+    v1 = int(np.ceil(min(max(h - 1.0, np.nanmax(v)), (1 + g) * h)))
+    return Intrinsics(u1 - u0 + 1, v1 - v0 + 1, K.fx, K.fy, K.cx - u0, K.cy - v0)
 
 
 @dataclass(frozen=True, eq=False)
 class Undistorter:
     """cv2.remap maps from the ideal pinhole's pixels to the distorted frame."""
 
-    intrinsics: Intrinsics
+    intrinsics: Intrinsics                     # the recorded frame's camera (with distortion)
     map_x: np.ndarray
     map_y: np.ndarray
     valid: np.ndarray                          # ideal pixels whose source lies on the frame
 
     @classmethod
     def for_camera(cls, K: Intrinsics) -> "Undistorter":
-        u, v = np.meshgrid(np.arange(K.width, dtype=np.float64), np.arange(K.height, dtype=np.float64))
-        xn = np.stack([(u.ravel() - K.cx) / K.fx, (v.ravel() - K.cy) / K.fy, np.ones(u.size)], axis=1)
+        Ki = ideal(K)
+        u, v = np.meshgrid(np.arange(Ki.width, dtype=np.float64), np.arange(Ki.height, dtype=np.float64))
+        xn = np.stack([(u.ravel() - Ki.cx) / Ki.fx, (v.ravel() - Ki.cy) / Ki.fy, np.ones(u.size)], axis=1)
         px = K.project_cam(xn)
-        valid = K.in_image(px, margin=0.5).reshape(K.height, K.width)
-        return cls(K, px[:, 0].reshape(K.height, K.width).astype(np.float32),
-                   px[:, 1].reshape(K.height, K.width).astype(np.float32), valid)
+        valid = K.in_image(px, margin=0.5).reshape(Ki.height, Ki.width)
+        return cls(K, px[:, 0].reshape(Ki.height, Ki.width).astype(np.float32),
+                   px[:, 1].reshape(Ki.height, Ki.width).astype(np.float32), valid)
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         import cv2
@@ -91,7 +117,8 @@ class Undistorter:
 
 
 def ground_view(name: str, K: Intrinsics, pose: SE3) -> View:
-    return View(name, GROUND, PinholeCamera(ideal(K), pose), K.width, K.height)
+    Ki = ideal(K)
+    return View(name, GROUND, PinholeCamera(Ki, pose), Ki.width, Ki.height)
 
 
 def ortho_view(camera: OrthoCamera) -> View:
