@@ -149,13 +149,20 @@ def test_no_facades_with_gps_fall_back_to_gps_and_icp(small_ws, tmp_path):
     assert "façade" in rep.extra["boundary_failure"]
     doc = json.loads(ws.registration("transforms.json").read_text())
     assert doc["method"] == rep.counts["method"]
-    # the transform recorded is the one the cameras moved by
+    # the transforms recorded are the ones the cameras moved by
+    from crossview.geometry.transforms import rotation_from_quaternion
+
     _, ground = read_tum(ws.ground("trajectory.tum"))
     _, utm = read_tum(ws.registration("trajectory_utm.tum"))
+    rows = np.array(doc["frame_sim3"]["rows"])
+    assert len(rows) == len(ground)
+    moved = [Sim3(rotation_from_quaternion(r[1:5]), r[5:], r[0]).apply(p.t[None])[0] for r, p in zip(rows, ground)]
+    assert np.allclose(moved, [p.t for p in utm], atol=1e-3)
+    # the GPS + ICP answer itself is recorded too, and the road match moved it by less than its search
     S = Sim3.from_dict(doc["applied_sim3"])
     dz = np.array(doc["applied_vertical_offsets_m"])
-    assert np.allclose(S.apply(np.array([p.t for p in ground])) + np.c_[0 * dz, 0 * dz, dz], [p.t for p in utm],
-                       atol=1e-3)
+    icp = S.apply(np.array([p.t for p in ground])) + np.c_[0 * dz, 0 * dz, dz]
+    assert np.abs(icp - np.array([p.t for p in utm]))[:, :2].max() < 4.0
     from crossview.evaluation.stage import evaluate_registration
 
     assert evaluate_registration(ws)["rmse_m"] < 5.0

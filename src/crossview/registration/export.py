@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crossview.geometry.transforms import SE3, Sim2, Sim3
+from crossview.geometry.transforms import SE3, Sim2, Sim3, quaternion_from_rotation
 from crossview.io.atomic import write_json
 
 
@@ -74,12 +74,14 @@ def write_ground_geojson(path: Path, boundaries: list[np.ndarray], chosen: dict[
 
 
 def transforms_document(lf, seg, boundaries, b, scale_source: str, sigma_m: float, method: str,
-                        used: Sim3 | None, used_dz: np.ndarray | None = None) -> dict:
+                        used: Sim3 | None, used_dz: np.ndarray | None = None,
+                        frames: list[Sim3] | None = None) -> dict:
     """Everything needed to redo the mapping: levelled frame, segments, hypotheses,
     the MRF's choice and the refined per-segment Sim2 with its vertical offset
     (`b`, a boundary.BoundaryResult, None when the boundaries gave nothing); `used`
-    is the single transform applied instead when the method fell back to GPS + ICP,
-    `used_dz` the per-camera height offsets added after it."""
+    is the single transform of the GPS + ICP fallback, `used_dz` the per-camera height
+    offsets added after it; `frames` what every trajectory row finally moved by (the
+    above, then the road match, the pose refinement and the road heights)."""
     anchor_of = {} if b is None else {int(i): (float(s), bool(k))
                                       for i, s, k in zip(b.anchor_segments, b.anchor_s, b.keep)}
     node_of = {} if b is None else {int(i): n for n, i in enumerate(b.searched)}
@@ -114,10 +116,20 @@ def transforms_document(lf, seg, boundaries, b, scale_source: str, sigma_m: floa
                         "scale_source": scale_source, "sim3": lf.sim3().to_dict()},
         "convention": "map_xy = s R(theta) levelled_xy + t; map_z = s levelled_z + vertical_offset; "
                       "levelled = level_frame.sim3(ground); with applied_sim3, map = applied_sim3(ground) "
-                      "+ (0, 0, applied_vertical_offsets_m[trajectory row])",
+                      "+ (0, 0, applied_vertical_offsets_m[trajectory row]); frame_sim3 holds the final "
+                      "mapping per row, after the road match and the refinements",
+        "frame_sim3": None if frames is None else {
+            "convention": "per trajectory row (registration/trajectory_utm.tum): [s, qw, qx, qy, qz, tx, ty, tz], "
+                          "map = s R ground + t, the whole mapping of that row's camera and points",
+            "rows": [_sim3_row(S) for S in frames]},
         "search": None if b is None else {"evaluated": b.stats.evaluated, "seconds": b.stats.seconds,
                                           "per_second": b.stats.per_second},
         "mrf": None if b is None else {"energy": b.mrf.energy, "h": b.mrf.h},
         "segments": segs,
         "hypotheses": hyp,
     }
+
+
+def _sim3_row(S: Sim3) -> list[float]:
+    q = quaternion_from_rotation(S.R)
+    return [round(S.s, 10)] + [round(float(v), 10) for v in q] + [round(float(v), 5) for v in S.t]

@@ -456,6 +456,7 @@ def run(ctx) -> None:
         with rep.phase("road_match"):
             frame_sim3 = _road_refine(ws, inp, frame_sim3, cfg, rep, log)
 
+    final_sim3 = list(frame_sim3)     # what each trajectory row moved by, after every step below
     with rep.phase("apply"):
         reg_xyz, reg_n = boundary.apply_per_frame(xyz, inp.ground.normals, point_frame, frame_sim3)
         poses_utm = [_wc_under(p, S) for p, S in zip(inp.poses_wc, frame_sim3)]
@@ -486,6 +487,7 @@ def run(ctx) -> None:
                 if reg_n is not None:
                     reg_n[sel] = C.rotate(reg_n[sel])
                 poses_utm[f] = _wc_under(poses_utm[f], C)
+                final_sim3[f] = Sim3(C.R, C.t).compose(final_sim3[f])
             for im, f in zip(inp.model.images, image_frame):
                 if im.image_id not in refined.poses and int(f) in corrections:
                     refined.poses[im.image_id] = _cw_under(_cw_under(im.pose, image_sims[im.image_id]),
@@ -499,6 +501,7 @@ def run(ctx) -> None:
         if dz is not None:
             reg_xyz[:, 2] += dz[point_frame]
             poses_utm = [SE3(p.R, p.t + np.array([0.0, 0.0, d])) for p, d in zip(poses_utm, dz)]
+            final_sim3 = [Sim3(np.eye(3), np.array([0.0, 0.0, d])).compose(S) for S, d in zip(final_sim3, dz)]
             for im, f in zip(inp.model.images, image_frame):
                 lift = Sim3(np.eye(3), np.array([0.0, 0.0, float(dz[f])]))
                 image_sims[im.image_id] = lift.compose(image_sims[im.image_id])
@@ -553,4 +556,5 @@ def run(ctx) -> None:
                 np.savez_compressed(f, point_segment=seg.point_segment.astype(np.int32))
         write_json(ws.registration("transforms.json"), export.transforms_document(
             lf, seg, boundaries, b, "gps" if gps_sim is not None else "camera_height", cfg.blend_sigma_m,
-            rep.counts["method"], S_icp if rep.counts["method"].startswith("gps + icp") else None, icp_dz))
+            rep.counts["method"], S_icp if rep.counts["method"].startswith("gps + icp") else None, icp_dz,
+            final_sim3))
