@@ -190,8 +190,9 @@ def cut_charts(at: Atlas, patches: list[Patch], image: np.ndarray, raw: np.ndarr
     for p in patches:
         c = crop(image, p.origin, p.size)
         k = None
-        if exposure is not None and p.texels is not None and len(p.texels):
-            k = exposure.texel_factor(p.label, p.verts[p.local_faces(faces)[p.texel_face]], p.texel_bary)
+        local = p.local_faces(faces)
+        if exposure is not None and exposure.applies_to(p.label) and p.texels is not None and len(p.texels):
+            k = exposure.texel_factor(p.label, p.verts[local[p.texel_face]], p.texel_bary)
             c = scale_8bit(c.reshape(-1, 3), np.full(c.shape[0] * c.shape[1], np.median(k))).reshape(c.shape)
             c = np.rint(c).astype(np.uint8)
         h, w = p.chart_shape
@@ -201,7 +202,7 @@ def cut_charts(at: Atlas, patches: list[Patch], image: np.ndarray, raw: np.ndarr
         x, y = p.at
         page[y:y + h, x:x + w] = c
         if p.texels is not None and len(p.texels):
-            tri = vertices[p.verts][p.local_faces(faces)[p.texel_face]]
+            tri = vertices[p.verts][local[p.texel_face]]
             X = np.einsum("nk,nkc->nc", p.texel_bary, tri)
             col = sample_image(raw, raw_project(X), cubic=True)
             if k is not None:

@@ -134,7 +134,7 @@ class Blender:
             if sub.size:
                 parts.append((k, sub, w[sub]))
                 pts.append(self._points(k, sub))
-                if self.exposure is not None:
+                if self.exposure is not None and self.exposure.applies_to(view):
                     gains.append(self.exposure.texel_factor(view, p.verts[self.local[k][sub]],
                                                             p.texel_bary[self.mask[k]][sub]))
         if not parts:

@@ -41,6 +41,10 @@ class Exposure:
     face_target: np.ndarray      # (n_faces,) pixel-weighted mean log gain of the frames seeing the face
     vertex_target: np.ndarray    # (n_verts,) mean of the adjacent faces' targets; NaN where none
 
+    def applies_to(self, view: int) -> bool:
+        """Whether texels of `view` are scaled (a ground frame with an estimated gain)."""
+        return bool(np.isfinite(self.log_gain[view]))
+
     def observation_factor(self, face: np.ndarray, view: np.ndarray) -> np.ndarray:
         """Linear gain that brings (face, view) observations to the face's target (1 where unknown)."""
         d = self.face_target[face] - self.log_gain[view]
