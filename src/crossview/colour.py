@@ -16,7 +16,28 @@ def srgb_decode(v: np.ndarray) -> np.ndarray:
     return np.where(v <= 0.04045, v / 12.92, np.power((np.clip(v, 0.04045, None) + 0.055) / 1.055, 2.4))
 
 
+_ENCODE_STEPS = 1 << 14     # linear-light bins of the encoding table: 0.2 levels at black, finer above
+
+
+def _tables() -> tuple[np.ndarray, np.ndarray]:
+    global _TABLES
+    if _TABLES is None:
+        dec = srgb_decode(np.arange(256) / 255.0).astype(np.float32)
+        enc = (srgb_encode(np.arange(_ENCODE_STEPS + 1) / _ENCODE_STEPS) * 255.0).astype(np.float32)
+        _TABLES = dec, enc
+    return _TABLES
+
+
+_TABLES: tuple[np.ndarray, np.ndarray] | None = None
+
+
 def scale_8bit(values: np.ndarray, gain: np.ndarray) -> np.ndarray:
-    """8-bit sRGB values (n, 3) float times a linear-light gain (n,), as float 8-bit."""
-    lin = srgb_decode(np.asarray(values, np.float32) / np.float32(255.0)) * np.asarray(gain, np.float32)[:, None]
-    return np.clip(srgb_encode(lin) * 255.0, 0, 255).astype(np.float32)
+    """8-bit sRGB values (n, 3) times a linear-light gain (n,), as float 8-bit levels.
+
+    Through tables (values rounded to whole levels first): the texture scales hundreds
+    of millions of texels, and two powers per value cost minutes on the medium city."""
+    dec, enc = _tables()
+    v = np.clip(np.rint(np.asarray(values, np.float32)), 0, 255).astype(np.uint8)
+    lin = dec[v] * np.asarray(gain, np.float32)[:, None]
+    idx = np.minimum(lin * np.float32(_ENCODE_STEPS) + np.float32(0.5), np.float32(_ENCODE_STEPS)).astype(np.int32)
+    return enc[idx]

@@ -298,7 +298,7 @@ class TextureConfig(_Section):
     local_poisson: bool = True
     atlas_size: int = Field(4096, ge=256, le=16384)
     glb: bool = True
-    max_views: int = Field(700, ge=1, description="ground frames used at most (every n-th registered frame)")
+    max_views: int = Field(400, ge=1, description="ground frames used at most (every n-th registered frame)")
     view_stride: int | None = Field(None, ge=1, description="use every n-th registered frame; default: from max_views")
     min_visible_fraction: float = Field(0.75, gt=0, le=1, description="a view is a candidate for a face it sees this much of")
     max_candidates: int = Field(8, ge=1, le=64, description="best views per face kept for the MRF")
