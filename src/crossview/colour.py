@@ -2,6 +2,8 @@
 texture's exposure harmonisation: gains act on linear light, images are stored encoded."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -19,16 +21,12 @@ def srgb_decode(v: np.ndarray) -> np.ndarray:
 _ENCODE_STEPS = 1 << 14     # linear-light bins of the encoding table: 0.2 levels at black, finer above
 
 
+@functools.cache
 def _tables() -> tuple[np.ndarray, np.ndarray]:
-    global _TABLES
-    if _TABLES is None:
-        dec = srgb_decode(np.arange(256) / 255.0).astype(np.float32)
-        enc = (srgb_encode(np.arange(_ENCODE_STEPS + 1) / _ENCODE_STEPS) * 255.0).astype(np.float32)
-        _TABLES = dec, enc
-    return _TABLES
-
-
-_TABLES: tuple[np.ndarray, np.ndarray] | None = None
+    """Decoding of the 256 levels, and encoding of `_ENCODE_STEPS` + 1 linear values."""
+    dec = srgb_decode(np.arange(256) / 255.0).astype(np.float32)
+    enc = (srgb_encode(np.arange(_ENCODE_STEPS + 1) / _ENCODE_STEPS) * 255.0).astype(np.float32)
+    return dec, enc
 
 
 def scale_8bit(values: np.ndarray, gain: np.ndarray) -> np.ndarray:

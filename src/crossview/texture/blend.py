@@ -101,11 +101,6 @@ class Blender:
     def views(self) -> set[int]:
         return set(np.unique(self.bs.view).tolist()) if len(self.bs) else set()
 
-    def _points(self, k: int, sub: np.ndarray) -> np.ndarray:
-        p = self.at.patches[k]
-        tri = self.vertices[p.verts][self.local[k][sub]]
-        return np.einsum("nk,nkc->nc", p.texel_bary[self.mask[k]][sub], tri)
-
     def add_selected(self, label: int) -> None:
         """The selected view's samples, read back from the pages `cut_charts` filled."""
         for k in self.of_label.get(label, []):
@@ -133,10 +128,11 @@ class Blender:
             sub = np.flatnonzero(w > 0)
             if sub.size:
                 parts.append((k, sub, w[sub]))
-                pts.append(self._points(k, sub))
+                tri_verts = p.verts[self.local[k][sub]]
+                bary = p.texel_bary[self.mask[k]][sub]
+                pts.append(np.einsum("nk,nkc->nc", bary, self.vertices[tri_verts]))
                 if self.exposure is not None and self.exposure.applies_to(view):
-                    gains.append(self.exposure.texel_factor(view, p.verts[self.local[k][sub]],
-                                                            p.texel_bary[self.mask[k]][sub]))
+                    gains.append(self.exposure.texel_factor(view, tri_verts, bary))
         if not parts:
             return
         px = raw_project(np.vstack(pts))

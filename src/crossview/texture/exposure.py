@@ -79,9 +79,8 @@ def estimate_log_gains(face: np.ndarray, view: np.ndarray, y: np.ndarray, w: np.
     out = np.full(n_views, np.nan)
     if n_f == 0:
         return out
-    e = np.zeros(n_views)
     rw = np.ones(len(y))
-    for _ in range(iterations):
+    for _ in range(max(1, iterations)):
         ww = w * rw
         W = csr_matrix((ww, (f, view)), shape=(n_f, n_views))
         D = np.asarray(W.sum(axis=1)).ravel()
