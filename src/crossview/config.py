@@ -146,6 +146,11 @@ class HeightScaleConfig(_Section):
 
 
 class GroundConfig(_Section):
+    mode: Literal["auto", "video", "stills"] = Field("auto", description="video: the tracker; stills: incremental "
+                                                     "SfM of wide-baseline photographs; auto: stills for a frames "
+                                                     "folder of at most stills_max_images images")
+    stills_max_images: int = Field(60, ge=2, description="auto mode: a frames folder this small is photographs")
+    stills_features: int = Field(8000, ge=100, description="SIFT features per photograph (stills mode)")
     frame_stride: int = Field(1, ge=1, description="use every n-th video frame")
     max_frames: int | None = Field(None, ge=2)
     features: Literal["orb"] = Field("orb", description="the tracker's features (SIFT only in the pycolmap "

@@ -51,51 +51,11 @@ def run(ctx) -> None:
     gps = _gps_track(ws, cfg, log)
     # one physical height for the ground map's scale and the registration's
     camera_height = cfg.height_scale.camera_height_m or ctx.cfg.registration.camera_height_m
-    status: dict[int, tuple[float, str]] = {}
-    tracker = None
-    prev_gray = None
-    size = None
-    kf_images: dict[int, np.ndarray] = {}
-    ring: dict[int, np.ndarray] = {}
-    t0 = time.perf_counter()
-    with rep.phase("tracking"):
-        for fr in iter_frames(videos, frame_files, cfg.frame_stride, cfg.max_frames, log):
-            if fr.bgr is None:
-                status[fr.index] = (fr.time, "unreadable image")
-                continue
-            if size is None:
-                size = fr.bgr.shape[:2]
-                f, why = focal_guess(cfg, size[1], frame_files[0] if frame_files and not videos else None)
-                K0 = Intrinsics(size[1], size[0], f, f, (size[1] - 1) / 2, (size[0] - 1) / 2)
-                log.info("ground: %dx%d frames, focal guess %.1f px (%s)", size[1], size[0], f, why)
-                tracker = Tracker(K0, cfg, gps=gps, camera_height_m=camera_height)
-            if fr.bgr.shape[:2] != size:
-                status[fr.index] = (fr.time, f"size {fr.bgr.shape[1]}x{fr.bgr.shape[0]} differs from the first frame")
-                continue
-            gray = cv2.cvtColor(fr.bgr, cv2.COLOR_BGR2GRAY)
-            problem = frame_problem(gray, prev_gray)
-            prev_gray = gray
-            if problem:
-                status[fr.index] = (fr.time, problem)
-                continue
-            s = tracker.feed(fr.index, fr.time, gray, fr.bgr)
-            status[fr.index] = (fr.time, s)
-            ring[fr.index] = fr.bgr
-            if s.startswith("keyframe"):
-                for k in _new_keyframes(tracker, kf_images):
-                    if k in ring:
-                        kf_images[k] = ring[k]
-            for k in [k for k in ring if k < fr.index - 60]:
-                del ring[k]
-            if fr.index % 200 == 0:
-                log.info("ground: frame %d, %s, %.1f frames/s", fr.index, s,
-                         (fr.index + 1) / max(1e-9, time.perf_counter() - t0))
-    if tracker is None:
-        raise InputError("no usable frame in the ground input", ws.ground_inputs)
-    with rep.phase("final_bundle"):
-        segments = tracker.finish()
-    K = tracker.K
-    track_time = time.perf_counter() - t0
+    if _stills_mode(cfg, videos, frame_files):
+        segments, K, status, kf_images, stats, track_time = _reconstruct_stills(ws, cfg, frame_files, rep, log)
+    else:
+        segments, K, status, kf_images, stats, track_time = _track_video(
+            ws, cfg, videos, frame_files, gps, camera_height, rep, log)
     per_seg = [segment_poses(seg, K, max_px=2 * cfg.ransac_px) for seg in segments]
     links = chain(segments)
     groups: dict[int, list[int]] = {}
@@ -159,7 +119,7 @@ def run(ctx) -> None:
         "map_points": sum(m.n_alive() for m in smaps), "segments": len(segments),
         "segments_linked": len(main_ids), "dense_points": len(cloud),
         "poses_refined": kinds["refined"], "poses_carried": kinds["carried"], "poses_bridged": kinds["bridged"],
-        "tracking_fps": round(len(status) / max(track_time, 1e-9), 2), **tracker.stats, **dense_stats})
+        "tracking_fps": round(len(status) / max(track_time, 1e-9), 2), **stats, **dense_stats})
     rep.parameters.update({"intrinsics": K.to_dict()})
     if gps is not None:
         al = [segments[i].gps for i in main_ids]
@@ -176,9 +136,105 @@ def run(ctx) -> None:
     if unreg:
         log.warning("ground: %d of %d frames not registered (%s); see ground/frames.csv", unreg, len(status),
                     _summary({k: v for k, v in status.items() if k not in registered}))
-    log.info("ground: tracker %s, %.1f frames/s", tracker.stats, len(status) / max(track_time, 1e-9))
+    log.info("ground: tracker %s, %.1f frames/s", stats, len(status) / max(track_time, 1e-9))
     log.info("ground: %d/%d frames registered, %d keyframes, %d segment(s), fx %.1f k1 %.3f", len(registered),
              len(status), rep.counts["keyframes"], len(segments), K.fx, K.k1)
+
+
+
+def _stills_mode(cfg, videos, frame_files) -> bool:
+    if cfg.mode != "auto":
+        return cfg.mode == "stills" and bool(frame_files) and not videos
+    return not videos and 2 <= len(frame_files) <= cfg.stills_max_images
+
+
+def _reconstruct_stills(ws, cfg, frame_files, rep, log):
+    """A frames folder of photographs: incremental SfM (stills.py), one segment."""
+    from crossview.ground import stills
+
+    status: dict[int, tuple[float, str]] = {}
+    images, kf_images, size = [], {}, None
+    t0 = time.perf_counter()
+    with rep.phase("tracking"):
+        prev = None
+        for fr in iter_frames([], frame_files, cfg.frame_stride, cfg.max_frames, log):
+            if fr.bgr is None:
+                status[fr.index] = (fr.time, "unreadable image")
+                continue
+            if size is None:
+                size = fr.bgr.shape[:2]
+            if fr.bgr.shape[:2] != size:
+                status[fr.index] = (fr.time, f"size {fr.bgr.shape[1]}x{fr.bgr.shape[0]} differs from the first image")
+                continue
+            gray = cv2.cvtColor(fr.bgr, cv2.COLOR_BGR2GRAY)
+            problem = frame_problem(gray, prev)
+            prev = gray
+            if problem:
+                status[fr.index] = (fr.time, problem)
+                continue
+            images.append(stills.extract(fr.index, fr.time, fr.bgr, cfg.stills_features))
+            kf_images[fr.index] = fr.bgr
+            status[fr.index] = (fr.time, "not registered")
+        if size is None:
+            raise InputError("no usable image in the ground frames folder", ws.ground_inputs)
+        f, why = focal_guess(cfg, size[1], frame_files[0])
+        K0 = Intrinsics(size[1], size[0], f, f, (size[1] - 1) / 2, (size[0] - 1) / 2)
+        log.info("ground: %d stills of %dx%d: incremental SfM, focal guess %.1f px (%s)", len(images), size[1],
+                 size[0], f, why)
+        res = stills.reconstruct(images, K0, estimate_focal=why.startswith("default"), ransac_px=cfg.ransac_px,
+                                 log=log)
+    for fi, s in res.status.items():
+        status[fi] = (status[fi][0], s)
+    segments = [res.segment] if res.segment.smap.keyframes else []
+    return segments, res.K, status, kf_images, res.stats, time.perf_counter() - t0
+
+
+def _track_video(ws, cfg, videos, frame_files, gps, camera_height, rep, log):
+    """Video (or a long frames folder): the tracker, then each segment's final BA."""
+    status: dict[int, tuple[float, str]] = {}
+    tracker = None
+    prev_gray = None
+    size = None
+    kf_images: dict[int, np.ndarray] = {}
+    ring: dict[int, np.ndarray] = {}
+    t0 = time.perf_counter()
+    with rep.phase("tracking"):
+        for fr in iter_frames(videos, frame_files, cfg.frame_stride, cfg.max_frames, log):
+            if fr.bgr is None:
+                status[fr.index] = (fr.time, "unreadable image")
+                continue
+            if size is None:
+                size = fr.bgr.shape[:2]
+                f, why = focal_guess(cfg, size[1], frame_files[0] if frame_files and not videos else None)
+                K0 = Intrinsics(size[1], size[0], f, f, (size[1] - 1) / 2, (size[0] - 1) / 2)
+                log.info("ground: %dx%d frames, focal guess %.1f px (%s)", size[1], size[0], f, why)
+                tracker = Tracker(K0, cfg, gps=gps, camera_height_m=camera_height)
+            if fr.bgr.shape[:2] != size:
+                status[fr.index] = (fr.time, f"size {fr.bgr.shape[1]}x{fr.bgr.shape[0]} differs from the first frame")
+                continue
+            gray = cv2.cvtColor(fr.bgr, cv2.COLOR_BGR2GRAY)
+            problem = frame_problem(gray, prev_gray)
+            prev_gray = gray
+            if problem:
+                status[fr.index] = (fr.time, problem)
+                continue
+            s = tracker.feed(fr.index, fr.time, gray, fr.bgr)
+            status[fr.index] = (fr.time, s)
+            ring[fr.index] = fr.bgr
+            if s.startswith("keyframe"):
+                for k in _new_keyframes(tracker, kf_images):
+                    if k in ring:
+                        kf_images[k] = ring[k]
+            for k in [k for k in ring if k < fr.index - 60]:
+                del ring[k]
+            if fr.index % 200 == 0:
+                log.info("ground: frame %d, %s, %.1f frames/s", fr.index, s,
+                         (fr.index + 1) / max(1e-9, time.perf_counter() - t0))
+    if tracker is None:
+        raise InputError("no usable frame in the ground input", ws.ground_inputs)
+    with rep.phase("final_bundle"):
+        segments = tracker.finish()
+    return segments, tracker.K, status, kf_images, tracker.stats, time.perf_counter() - t0
 
 
 def _gps_track(ws, cfg, log) -> gps_prior.GpsTrack | None:

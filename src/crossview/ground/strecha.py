@@ -5,10 +5,10 @@ same images.
 
     python -m crossview.ground.strecha /work/shared/data/strecha/fountain-P11 [--focal PX]
 
-The images are wide-baseline stills (a handful of views, 1536 x 1024), not video:
-the tracker's window search rarely applies and most frames go through the
-brute-force fallback; EXIF carries no focal, so the guess comes from --focal
-(default: the stage's 90 deg field-of-view guess).
+The images are wide-baseline stills (a handful of views, 1536 x 1024), not video, so
+the stage takes them in its stills mode (`ground/stills.py`: incremental SfM). EXIF
+carries no focal: without --focal the stage estimates it from the pairs'
+fundamental matrices.
 """
 from __future__ import annotations
 
