@@ -153,8 +153,8 @@ class GroundConfig(_Section):
     stills_features: int = Field(8000, ge=100, description="SIFT features per photograph (stills mode)")
     frame_stride: int = Field(1, ge=1, description="use every n-th video frame")
     max_frames: int | None = Field(None, ge=2)
-    features: Literal["orb"] = Field("orb", description="the tracker's features (SIFT only in the pycolmap "
-                                     "baseline, `bench ground --baseline`)")
+    features: Literal["orb"] = Field("orb", description="the video tracker's features (stills mode and the "
+                                     "pycolmap baseline use SIFT)")
     n_features: int = Field(3000, ge=100)
     focal_guess_px: float | None = Field(None, gt=0, description="default: EXIF, else 0.5 x image width (90 deg HFOV)")
     init_min_parallax_deg: float = Field(1.0, gt=0)
