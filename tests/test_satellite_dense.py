@@ -64,12 +64,21 @@ def test_median_grid_and_hole_filling():
     z = np.array([1.0, 5.0, 2.0, 7.0, np.nan, 9.0])
     g, n = median_grid(rows, cols, z, (3, 3))
     assert g[0, 0] == 2.0 and g[1, 1] == 7.0 and np.isnan(g[2, 2]) and n[0, 0] == 3
-    full = np.arange(25, dtype=np.float32).reshape(5, 5)
+    full = 0.1 * np.arange(25, dtype=np.float32).reshape(5, 5)      # a gentle slope
     holes = full.copy()
     holes[2, 2] = np.nan                      # an aliasing hole: closed
     holes[0:2, 3:5] = np.nan                  # a real gap at the corner: its corner cell stays
     f = fill_small_holes(holes)
-    assert f[2, 2] == pytest.approx(13.0) and np.isnan(f[0, 4])     # median of its 7 neighbours
+    assert f[2, 2] == pytest.approx(1.3) and np.isnan(f[0, 4])      # median of its 7 neighbours
+    # beside a roof edge a hole takes the surface most of its neighbours are on, not a
+    # median of roof and ground that would grow the roof over the ground
+    edge = np.zeros((5, 6), np.float32)
+    edge[:, 3:] = 20.0
+    edge[2, 2] = edge[2, 3] = np.nan
+    f = fill_small_holes(edge)
+    assert f[2, 2] == 0.0 and f[2, 3] == 20.0
+    edge[1, 1] = edge[3, 1] = np.nan          # now 3 ground neighbours and 2 roof: left empty
+    assert np.isnan(fill_small_holes(edge)[2, 2])
 
 
 def _city(shape=(160, 160), seed=0):

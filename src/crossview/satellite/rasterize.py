@@ -34,10 +34,14 @@ def median_grid(rows: np.ndarray, cols: np.ndarray, z: np.ndarray, shape: tuple[
     return out.reshape(shape), count.reshape(shape)
 
 
-def fill_small_holes(grid: np.ndarray, min_neighbours: int = 4) -> np.ndarray:
-    """Empty cells with at least `min_neighbours` of their 8 neighbours set take the
-    neighbours' median. Points sampled at the image's pixel pitch leave about a third
-    of same-sized cells empty by aliasing alone; this closes those, not real gaps."""
+def fill_small_holes(grid: np.ndarray, min_neighbours: int = 4, tol_m: float = 1.0) -> np.ndarray:
+    """Empty cells where at least `min_neighbours` of their 8 neighbours lie on one
+    surface (within `tol_m` of the neighbours' median) take the median of those.
+    Points sampled at the image's pixel pitch leave about a third of same-sized cells
+    empty by aliasing alone; this closes those, not real gaps. The agreement matters at
+    a roof edge: there an empty cell is most often ground the roof hid from one view,
+    and the plain median of three roof and two ground neighbours grew the roof over it
+    (medium bench: RMSE 2.92 -> 2.83 m, cells within 1 m 57.7 -> 57.2 %)."""
     H, W = grid.shape
     pad = np.pad(grid.astype(np.float32), 1, constant_values=np.nan)
     nb = np.stack([pad[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
@@ -46,5 +50,13 @@ def fill_small_holes(grid: np.ndarray, min_neighbours: int = 4) -> np.ndarray:
     hole = ~np.isfinite(grid) & (n >= min_neighbours)
     out = grid.copy()
     if hole.any():
-        out[hole] = np.nanmedian(nb[:, hole], axis=0)
+        v = nb[:, hole]
+        med = np.nanmedian(v, axis=0)
+        with np.errstate(invalid="ignore"):
+            agree = np.abs(v - med) <= tol_m
+        v = np.where(agree, v, np.nan)
+        ok = agree.sum(axis=0) >= min_neighbours
+        rows, cols = np.nonzero(hole)
+        out[rows[ok], cols[ok]] = np.nanmedian(v[:, ok], axis=0)
     return out
+
