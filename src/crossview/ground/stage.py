@@ -52,6 +52,8 @@ def run(ctx) -> None:
     # one physical height for the ground map's scale and the registration's
     camera_height = cfg.height_scale.camera_height_m or ctx.cfg.registration.camera_height_m
     if _stills_mode(cfg, videos, frame_files):
+        if gps is not None:
+            log.warning("ground: %s not used: the frames are taken as photographs (stills mode)", ws.gps_path)
         segments, K, status, kf_images, stats, track_time = _reconstruct_stills(ws, cfg, frame_files, rep, log)
     else:
         segments, K, status, kf_images, stats, track_time = _track_video(
@@ -139,7 +141,6 @@ def run(ctx) -> None:
     log.info("ground: tracker %s, %.1f frames/s", stats, len(status) / max(track_time, 1e-9))
     log.info("ground: %d/%d frames registered, %d keyframes, %d segment(s), fx %.1f k1 %.3f", len(registered),
              len(status), rep.counts["keyframes"], len(segments), K.fx, K.k1)
-
 
 
 def _stills_mode(cfg, videos, frame_files) -> bool:
