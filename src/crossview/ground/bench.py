@@ -1,5 +1,6 @@
 """Bench-only ground metrics: dense accuracy against the truth surface, time per
-phase, and with `--baseline` pycolmap's incremental mapping on the same frames.
+phase, and with `--baseline` pycolmap's incremental mapping on the same frames (and,
+where $CROSSVIEW_DATA holds Strecha's sets, both on those: `ground.strecha.*`).
 
 dense_within_10cm: the dense cloud is mapped into the truth's local frame by the
 Sim3 that aligns the estimated camera centres to the truth trajectory (the same
@@ -141,4 +142,28 @@ def extra(ws, executor, baseline: bool) -> dict:
         from crossview.ground.baseline import run_baseline
 
         out.update(run_baseline(ws))
+        out.update(real_data())
+    return out
+
+
+def real_data() -> dict:
+    """Strecha's fountain-P11 and Herz-Jesus-P8 (the issue's real data), ours beside
+    pycolmap, when $CROSSVIEW_DATA holds them (benchmark data is never downloaded)."""
+    import os
+    from pathlib import Path
+
+    from crossview.ground.strecha import compare
+
+    root = os.environ.get("CROSSVIEW_DATA")
+    out: dict = {}
+    for name in ("fountain-P11", "Herz-Jesus-P8"):
+        folder = Path(root) / "strecha" / name if root else None
+        if folder is None or not folder.is_dir():
+            continue
+        r = compare(folder)
+        for who in ("ours", "pycolmap"):
+            for k, v in r[who].items():
+                out[f"ground.strecha.{name}.{who}_{k}"] = v
+        if r["pycolmap"]["rmse_m"] > 0:
+            out[f"ground.strecha.{name}.ratio_to_pycolmap"] = round(r["ours"]["rmse_m"] / r["pycolmap"]["rmse_m"], 3)
     return out
