@@ -86,6 +86,9 @@ def test_reconstruct_from_a_bad_focal_guess():
     # cameras 1.25 m apart: the 0.3 px noise leaves millimetres
     assert ate(est, ref)["rmse_m"] < 0.02
     assert all(s == "keyframe" for s in res.status.values())
+    again = stills.reconstruct(images, guess, estimate_focal=True, ransac_px=2.0)     # one run, one answer
+    assert again.K.fx == res.K.fx
+    assert np.array_equal(again.segment.smap.keyframes[-1].pose.t, res.segment.smap.keyframes[-1].pose.t)
 
 
 def test_unmatched_photograph_is_reported_not_registered():

@@ -67,7 +67,10 @@ def extract(frame: int, time: float, bgr: np.ndarray, n_features: int) -> Image:
 def mutual_ratio_match(da: np.ndarray, db: np.ndarray, ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
     if len(da) < 2 or len(db) < 2:
         return np.zeros(0, int), np.zeros(0, int)
-    # kd-trees (OpenSfM's default): 5x faster than brute force on 8000 SIFT per image
+    # kd-trees (OpenSfM's default): 3x faster than brute force on 8000 SIFT per image.
+    # Their trees are randomised from OpenCV's global RNG: seeded per pair, a pair's
+    # matches do not depend on what ran before in the process
+    cv2.setRNGSeed(0)
     m = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
 
     def one_way(q, t):
@@ -165,6 +168,7 @@ def _keyframe(im: Image, pose: SE3) -> Keyframe:
 def reconstruct(images: list[Image], K0: Intrinsics, *, estimate_focal: bool, ransac_px: float,
                 log=None) -> StillsResult:
     n = len(images)
+    cv2.setRNGSeed(0)                        # RANSAC draws: one run = one answer
     status = {im.frame: "not registered: no verified matches" for im in images}
     tracks = _Tracks([len(im.kp) for im in images])
     pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
