@@ -40,7 +40,7 @@ def _arc_cameras(n: int) -> list[SE3]:
     return out
 
 
-def _scene(n_views: int = 6, seed: int = 0):
+def _scene(n_views: int = 6, seed: int = 0, K: Intrinsics = K_TRUE):
     """Points on three planes around the origin, seen by every camera; every point has
     its own descriptor (with a little noise per view), plus clutter keypoints."""
     rng = np.random.default_rng(seed)
@@ -53,7 +53,7 @@ def _scene(n_views: int = 6, seed: int = 0):
     cams = _arc_cameras(n_views)
     images = []
     for v, P in enumerate(cams):
-        px = K_TRUE.project_cam(P.apply(X)) + rng.normal(0, 0.3, (m, 2))
+        px = K.project_cam(P.apply(X)) + rng.normal(0, 0.3, (m, 2))
         inside = (px[:, 0] > 0) & (px[:, 0] < K_TRUE.width) & (px[:, 1] > 0) & (px[:, 1] < K_TRUE.height)
         clutter = 300
         kp = np.vstack([px[inside], rng.uniform([0, 0], [K_TRUE.width, K_TRUE.height], (clutter, 2))])
@@ -89,6 +89,14 @@ def test_reconstruct_from_a_bad_focal_guess():
     again = stills.reconstruct(images, guess, estimate_focal=True, ransac_px=2.0)     # one run, one answer
     assert again.K.fx == res.K.fx
     assert np.array_equal(again.segment.smap.keyframes[-1].pose.t, res.segment.smap.keyframes[-1].pose.t)
+
+
+def test_principal_point_off_the_centre_is_recovered():
+    K_off = Intrinsics(K_TRUE.width, K_TRUE.height, K_TRUE.fx, K_TRUE.fy, K_TRUE.cx + 14.0, K_TRUE.cy - 9.0)
+    images, cams = _scene(8, seed=3, K=K_off)
+    res = stills.reconstruct(images, K_TRUE, estimate_focal=False, ransac_px=2.0)
+    assert res.stats["registered"] == 8
+    assert abs(res.K.cx - K_off.cx) < 3.0 and abs(res.K.cy - K_off.cy) < 3.0
 
 
 def test_unmatched_photograph_is_reported_not_registered():
