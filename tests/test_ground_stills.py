@@ -106,7 +106,7 @@ def test_unmatched_photograph_is_reported_not_registered():
                        np.zeros((400, 3), np.uint8))
     res = stills.reconstruct(images + [odd], K_TRUE, estimate_focal=False, ransac_px=2.0)
     assert res.stats["registered"] == 4
-    assert res.status[9].startswith("not registered")
+    assert res.status[9] == "not registered: no verified matches"
 
 
 def test_stage_takes_a_small_frames_folder_as_stills(tmp_path):

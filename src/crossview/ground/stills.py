@@ -184,6 +184,8 @@ def reconstruct(images: list[Image], K0: Intrinsics, *, estimate_focal: bool, ra
                 Fs.append(F)
                 wts.append(len(ia))
     stats = {"image_pairs": n * (n - 1) // 2, "verified_pairs": len(pairs)}
+    for i in {i for p in pairs for i in p}:
+        status[images[i].frame] = "not registered: too few matches with the registered images"
     K = K0
     if estimate_focal:
         f = focal_from_fundamentals(Fs, wts, K0.width, K0.height)
@@ -210,8 +212,8 @@ def reconstruct(images: list[Image], K0: Intrinsics, *, estimate_focal: bool, ra
     ids = smap.add_points(X[ok][keep], np.zeros((len(rows_a), 32), np.uint8), images[i].rgb[rows_a],
                           kf_of[i], rows_a, kf_of[j], rows_b)
     point_of.update(zip(labels[i][rows_a].tolist(), ids.tolist()))
-    res = bundle.adjust(smap, K, list(kf_of.values()), refine_focal=False, refine_pp=False, refine_dist=False,
-                        outlier_px=2 * ransac_px, max_iterations=50)
+    bundle.adjust(smap, K, list(kf_of.values()), refine_focal=False, refine_pp=False, refine_dist=False,
+                  outlier_px=2 * ransac_px, max_iterations=50)
     failed: set[int] = set()
     while True:
         nxt = _next_image(labels, point_of, smap, kf_of, failed)
