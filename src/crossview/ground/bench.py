@@ -156,9 +156,9 @@ def real_data() -> dict:
 
     root = os.environ.get("CROSSVIEW_DATA")
     out: dict = {}
-    for name in ("fountain-P11", "Herz-Jesus-P8"):
-        folder = Path(root) / "strecha" / name if root else None
-        if folder is None or not folder.is_dir():
+    for name in ("fountain-P11", "Herz-Jesus-P8") if root else ():
+        folder = Path(root) / "strecha" / name
+        if not folder.is_dir():
             continue
         r = compare(folder)
         for who in ("ours", "pycolmap"):

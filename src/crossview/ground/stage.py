@@ -157,23 +157,13 @@ def _reconstruct_stills(ws, cfg, frame_files, rep, log):
     images, kf_images, size = [], {}, None
     t0 = time.perf_counter()
     with rep.phase("tracking"):
-        prev = None
-        for fr in iter_frames([], frame_files, cfg.frame_stride, cfg.max_frames, log):
-            if fr.bgr is None:
-                status[fr.index] = (fr.time, "unreadable image")
-                continue
-            if size is None:
-                size = fr.bgr.shape[:2]
-            if fr.bgr.shape[:2] != size:
-                status[fr.index] = (fr.time, f"size {fr.bgr.shape[1]}x{fr.bgr.shape[0]} differs from the first image")
-                continue
-            gray = cv2.cvtColor(fr.bgr, cv2.COLOR_BGR2GRAY)
-            problem = frame_problem(gray, prev)
-            prev = gray
+        for fr, gray, problem in _checked_frames(iter_frames([], frame_files, cfg.frame_stride, cfg.max_frames, log),
+                                              status):
+            size = size or fr.bgr.shape[:2]
             if problem:
                 status[fr.index] = (fr.time, problem)
                 continue
-            images.append(stills.extract(fr.index, fr.time, fr.bgr, cfg.stills_features))
+            images.append(stills.extract(fr.index, fr.time, fr.bgr, gray, cfg.stills_features))
             kf_images[fr.index] = fr.bgr
             status[fr.index] = (fr.time, "not registered")
         if size is None:
@@ -194,28 +184,18 @@ def _track_video(ws, cfg, videos, frame_files, gps, camera_height, rep, log):
     """Video (or a long frames folder): the tracker, then each segment's final BA."""
     status: dict[int, tuple[float, str]] = {}
     tracker = None
-    prev_gray = None
-    size = None
     kf_images: dict[int, np.ndarray] = {}
     ring: dict[int, np.ndarray] = {}
     t0 = time.perf_counter()
     with rep.phase("tracking"):
-        for fr in iter_frames(videos, frame_files, cfg.frame_stride, cfg.max_frames, log):
-            if fr.bgr is None:
-                status[fr.index] = (fr.time, "unreadable image")
-                continue
-            if size is None:
+        for fr, gray, problem in _checked_frames(
+                iter_frames(videos, frame_files, cfg.frame_stride, cfg.max_frames, log), status):
+            if tracker is None:
                 size = fr.bgr.shape[:2]
                 f, why = focal_guess(cfg, size[1], frame_files[0] if frame_files and not videos else None)
                 K0 = Intrinsics(size[1], size[0], f, f, (size[1] - 1) / 2, (size[0] - 1) / 2)
                 log.info("ground: %dx%d frames, focal guess %.1f px (%s)", size[1], size[0], f, why)
                 tracker = Tracker(K0, cfg, gps=gps, camera_height_m=camera_height)
-            if fr.bgr.shape[:2] != size:
-                status[fr.index] = (fr.time, f"size {fr.bgr.shape[1]}x{fr.bgr.shape[0]} differs from the first frame")
-                continue
-            gray = cv2.cvtColor(fr.bgr, cv2.COLOR_BGR2GRAY)
-            problem = frame_problem(gray, prev_gray)
-            prev_gray = gray
             if problem:
                 status[fr.index] = (fr.time, problem)
                 continue
@@ -236,6 +216,23 @@ def _track_video(ws, cfg, videos, frame_files, gps, camera_height, rep, log):
     with rep.phase("final_bundle"):
         segments = tracker.finish()
     return segments, tracker.K, status, kf_images, tracker.stats, time.perf_counter() - t0
+
+
+def _checked_frames(frames, status: dict):
+    """(frame, gray, why it cannot be used or None) for every readable frame of the
+    first one's size; unreadable and odd-sized frames only go into `status`."""
+    size, prev = None, None
+    for fr in frames:
+        if fr.bgr is None:
+            status[fr.index] = (fr.time, "unreadable image")
+            continue
+        size = size or fr.bgr.shape[:2]
+        if fr.bgr.shape[:2] != size:
+            status[fr.index] = (fr.time, f"size {fr.bgr.shape[1]}x{fr.bgr.shape[0]} differs from the first frame")
+            continue
+        gray = cv2.cvtColor(fr.bgr, cv2.COLOR_BGR2GRAY)
+        yield fr, gray, frame_problem(gray, prev)
+        prev = gray
 
 
 def _gps_track(ws, cfg, log) -> gps_prior.GpsTrack | None:

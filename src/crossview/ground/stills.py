@@ -30,7 +30,7 @@ from crossview.geometry.pinhole import Intrinsics
 from crossview.geometry.transforms import SE3
 from crossview.ground import bundle, twoview
 from crossview.ground.slam_map import FrameTrack, Keyframe, SlamMap
-from crossview.ground.tracker import Segment
+from crossview.ground.tracker import Segment, _rgb_at
 
 MIN_INLIERS = 30            # verified matches for a pair to count
 INIT_MIN_ANGLE_DEG = 3.0    # median ray angle of the starting pair
@@ -56,14 +56,11 @@ class StillsResult:
     stats: dict = field(default_factory=dict)
 
 
-def extract(frame: int, time: float, bgr: np.ndarray, n_features: int) -> Image:
-    gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+def extract(frame: int, time: float, bgr: np.ndarray, gray: np.ndarray, n_features: int) -> Image:
     kps, desc = cv2.SIFT_create(nfeatures=n_features).detectAndCompute(gray, None)
     kp = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
     desc = np.zeros((0, 128), np.float32) if desc is None else desc
-    r = np.clip(np.round(kp[:, 1]).astype(int), 0, bgr.shape[0] - 1)
-    c = np.clip(np.round(kp[:, 0]).astype(int), 0, bgr.shape[1] - 1)
-    return Image(frame, time, kp, desc, bgr[r, c, ::-1].copy())
+    return Image(frame, time, kp, desc, _rgb_at(bgr, kp))
 
 
 def mutual_ratio_match(da: np.ndarray, db: np.ndarray, ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
