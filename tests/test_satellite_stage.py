@@ -27,7 +27,7 @@ def test_satellite_stage_on_the_small_city(synth_ws, tmp_path):
     r = run_cli("satellite", ws, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     sat = ws / "satellite"
-    for name in ("dsm.tif", "dsm_median.tif", "ortho.tif", "pan_ortho.tif", "ndvi.tif", "cloud.las", "pairs.json",
+    for name in ("dsm.tif", "dsm_fill_mask.tif", "dsm_median.tif", "ortho.tif", "pan_ortho.tif", "ndvi.tif", "cloud.las", "pairs.json",
                  "pair_00/dsm.tif", "pair_00/cloud.las", "report.json", "dsm.png", "ortho.png"):
         assert (sat / name).exists(), name
     with rasterio.open(sat / "dsm.tif") as d, rasterio.open(sat / "ortho.tif") as o:
@@ -42,7 +42,14 @@ def test_satellite_stage_on_the_small_city(synth_ws, tmp_path):
     m = json.loads((ws / "evaluation" / "metrics.json").read_text())["satellite"]
     # the independent left-right check trades cells for blunders: 3.10 m / 54.8 % within 1 m
     # with the check read from one summed volume, 2.57 m / 49.3 % with it
-    assert m["dsm_median_abs_m"] < 0.4 and m["completeness"] > 0.45 and m["dsm_rmse_m"] < 2.9, m
+    assert m["measured_completeness"] > 0.45 and m["measured_rmse_m"] < 2.9, m
+    # the holes filled from the lowest surface around them: most are occluded ground
+    assert m["dsm_median_abs_m"] < 0.4 and m["completeness"] > m["measured_completeness"] + 0.15, m
+    assert m["coverage"] > 0.95 and m["dsm_rmse_m"] < 1.5 * m["measured_rmse_m"], m
+    # the cloud holds the measured cells only
+    with rasterio.open(sat / "dsm_fill_mask.tif") as f, rasterio.open(sat / "dsm.tif") as d:
+        n_measured = int((np.isfinite(d.read(1)) & (f.read(1) == 0)).sum())
+    assert rep["counts"]["cloud_points"] == n_measured and rep["counts"]["dsm_cells_filled"] > 0
     ndvi = rasterio.open(sat / "ndvi.tif").read(1)
     assert np.nanmax(ndvi) > 0.5 and np.nanmin(ndvi) < 0.2         # trees and roofs both there
 

@@ -65,6 +65,9 @@ class FusionConfig(_Section):
     min_ncc: float = Field(0.2, ge=-1, le=1, description="a cell's best height scoring below this is dropped")
     edge_radius_cells: int = Field(6, ge=0, le=50, description="cells this close to a height step test the "
                                    "neighbourhood's low and high surfaces too")
+    fill_holes: bool = Field(True, description="fill the fused DSM's enclosed holes from the lowest surface "
+                             "around them (occluded ground); dsm_fill_mask.tif marks those cells")
+    fill_max_distance_m: float = Field(100.0, gt=0, description="a hole is filled only from heights this close")
 
 
 class SatelliteConfig(_Section):

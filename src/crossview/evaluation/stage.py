@@ -21,7 +21,9 @@ STAGE_GROUPS = {"satellite": "satellite", "ground": "ground", "register": "regis
                 "texture": "texture"}
 
 
-def _dsm_on_truth_grid(path: Path, truth):
+def _dsm_on_truth_grid(path: Path, truth, without: Path | None = None):
+    """The DSM at `path` resampled onto the truth grid; cells set in the mask raster
+    `without` (same grid as the DSM) are left out first."""
     from crossview.evaluation.metrics import resample_to_grid
     from crossview.io.raster import read_raster
 
@@ -29,6 +31,8 @@ def _dsm_on_truth_grid(path: Path, truth):
     data = est.data.astype(np.float64)
     if est.nodata is not None and np.isfinite(est.nodata):
         data[data == est.nodata] = np.nan
+    if without is not None:
+        data[read_raster(without, bands=1).data.astype(bool)] = np.nan
     if est.transform == truth.transform and est.shape == truth.shape:
         return data
     return resample_to_grid(data, est.transform, truth.transform, truth.shape, np.nan)
@@ -68,7 +72,9 @@ def shift_reference(ref: np.ndarray, offset_m, cell_m: float) -> np.ndarray:
 
 def evaluate_satellite(ws: Workspace, truth) -> dict:
     """DSM errors after the translation alignment (`align_to_reference`); the offset and
-    the unaligned RMSE are reported beside them. Completeness: cells within 1 m."""
+    the unaligned RMSE are reported beside them. Completeness: cells within 1 m.
+    Where the stage filled holes, the fused DSM's measured cells alone are scored too
+    (`measured_*`): that is the DSM the median fusion and the best pair compare with."""
     from crossview.evaluation.metrics import dsm_errors
 
     out: dict = {}
@@ -77,8 +83,8 @@ def evaluate_satellite(ws: Workspace, truth) -> dict:
     ref = truth.data.astype(np.float64)
     cell = abs(truth.transform.a)
 
-    def errors(path):
-        est = _dsm_on_truth_grid(path, truth)
+    def errors(path, without=None):
+        est = _dsm_on_truth_grid(path, truth, without)
         moved, offset = align_to_reference(est, ref, cell)
         return dsm_errors(est, moved), offset, dsm_errors(est, ref)
 
@@ -86,12 +92,19 @@ def evaluate_satellite(ws: Workspace, truth) -> dict:
     out.update(dsm_rmse_m=e.rmse_m, dsm_median_abs_m=e.median_abs_m, dsm_nmad_m=e.nmad_m,
                completeness=e.within_1m, coverage=e.completeness, dsm_offset_m=[round(v, 3) for v in offset],
                dsm_rmse_unaligned_m=raw.rmse_m)
+    fused = e
+    if ws.satellite("dsm_fill_mask.tif").exists():
+        fused = errors(ws.satellite("dsm.tif"), ws.satellite("dsm_fill_mask.tif"))[0]
+        out.update(measured_rmse_m=fused.rmse_m, measured_completeness=fused.within_1m,
+                   measured_coverage=fused.completeness)
     median = ws.satellite("dsm_median.tif")
     if median.exists():
         out["median_fusion_rmse_m"] = errors(median)[0].rmse_m
+        out["fusion_gain_vs_median"] = 1.0 - fused.rmse_m / out["median_fusion_rmse_m"]
     pair_rmse = [errors(p)[0].rmse_m for p in sorted(ws.stage_dir("satellite").glob("pair_*/dsm.tif"))]
     if pair_rmse:
         out["best_pair_rmse_m"] = float(np.nanmin(pair_rmse))
+        out["fusion_gain_vs_best_pair"] = 1.0 - fused.rmse_m / out["best_pair_rmse_m"]
     return out
 
 

@@ -55,6 +55,10 @@ def write_dsm(path, grid: Grid, dsm: np.ndarray) -> None:
     write_png_quicklook(path.with_suffix(".png"), dsm, cmap="terrain")
 
 
+def write_mask(path, grid: Grid, mask: np.ndarray) -> None:
+    write_raster(path, Raster(mask.astype(np.uint8), grid.transform, _crs(grid), None, ("filled",)))
+
+
 def _gray(values: np.ndarray) -> np.ndarray:
     ok = np.isfinite(values)
     if not ok.any():

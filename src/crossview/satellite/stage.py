@@ -19,6 +19,7 @@ from crossview.satellite.consistency import reject_inconsistent
 from crossview.satellite.coregister import apply_shift, estimate_shift
 from crossview.satellite.fusion import adaptive_fusion, median_fusion
 from crossview.satellite.grid import tiles
+from crossview.satellite.inpaint import fill_from_lowest
 from crossview.inputs import inspect_satellite_images
 from crossview.satellite.inventory import build_inventory
 from crossview.satellite.orientation import height_range, orient
@@ -109,14 +110,24 @@ def run(ctx) -> None:
                                      height_sigma_m=f.height_sigma_m, min_support=f.min_support)
         else:
             dsm = med
+        measured = dsm
+        if cfg.fusion.fill_holes:
+            dsm, filled = fill_from_lowest(dsm, grid.gsd, max_distance_m=cfg.fusion.fill_max_distance_m)
+            products.write_mask(ws.satellite("dsm_fill_mask.tif"), grid, filled)
+            rep.counts.update(dsm_cells_filled=int(filled.sum()))
+            log.info("satellite: %.1f %% of the DSM's cells measured, %.1f %% filled from the surface around them",
+                     100 * np.isfinite(measured).mean(), 100 * filled.mean())
+        else:
+            ws.satellite("dsm_fill_mask.tif").unlink(missing_ok=True)      # a mask from an earlier run
         products.write_dsm(ws.satellite("dsm.tif"), grid, dsm)
     with rep.phase("orthophoto"):
         ortho = products.write_orthos(ws, inv.views, rpcs, sources, grid, dsm)
     with rep.phase("cloud"):
-        n_cloud = products.write_cloud(ws.satellite("cloud.las"), grid, dsm, ortho)
+        n_cloud = products.write_cloud(ws.satellite("cloud.las"), grid, measured, ortho)   # measured cells only
     rep.counts.update(images=len(inv.views), dropped=len(inv.dropped), pairs=len(pairs), tiles=len(tl),
                       tie_points=o.correction.n_inliers, cloud_points=n_cloud,
-                      dsm_cells_valid=int(np.isfinite(dsm).sum()), dsm_cells=int(dsm.size),
+                      dsm_cells_valid=int(np.isfinite(dsm).sum()), dsm_cells_measured=int(np.isfinite(measured).sum()),
+                      dsm_cells=int(dsm.size),
                       disparity_evaluations=int(sum(t["evaluations"] for t in tile_log)))
     rep.extra.update(tie_residual_before_px=o.correction.residual_before_px,
                      tie_residual_after_px=o.correction.residual_after_px, height_range_m=list(hr),
