@@ -211,3 +211,22 @@ def test_threaded_compression_writes_the_same_bytes(tmp_path, cog):
     blobs = [p.read_bytes() for p in paths]
     assert blobs[0] == blobs[1] == blobs[2]
     np.testing.assert_array_equal(read_raster(paths[0]).data, data)
+
+
+def test_read_heights_leaves_out_the_masked_cells(tmp_path):
+    from crossview.io.raster import read_heights
+
+    t = Affine(0.5, 0, 500000, 0, -0.5, 4100000)
+    z = np.arange(12, dtype=np.float32).reshape(3, 4)
+    z[0, 0] = -9999
+    write_raster(tmp_path / "dsm.tif", Raster(z, t, "EPSG:32617", -9999, ("height",)))
+    m = np.zeros((3, 4), np.uint8)
+    m[1, 2] = 1
+    write_raster(tmp_path / "mask.tif", Raster(m, t, "EPSG:32617", None, ("filled",)))
+    h, r = read_heights(tmp_path / "dsm.tif", tmp_path / "mask.tif")
+    assert np.isnan(h[0, 0]) and np.isnan(h[1, 2]) and np.isfinite(h).sum() == 10 and r.shape == (3, 4)
+    h, _ = read_heights(tmp_path / "dsm.tif", tmp_path / "absent.tif")     # no mask: every height
+    assert np.isfinite(h).sum() == 11
+    write_raster(tmp_path / "other.tif", Raster(np.zeros((2, 2), np.uint8), t, "EPSG:32617", None))
+    with pytest.raises(InputError, match="other.tif"):
+        read_heights(tmp_path / "dsm.tif", tmp_path / "other.tif")

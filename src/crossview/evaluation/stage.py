@@ -25,14 +25,9 @@ def _dsm_on_truth_grid(path: Path, truth, without: Path | None = None):
     """The DSM at `path` resampled onto the truth grid; cells set in the mask raster
     `without` (same grid as the DSM) are left out first."""
     from crossview.evaluation.metrics import resample_to_grid
-    from crossview.io.raster import read_raster
+    from crossview.io.raster import read_heights
 
-    est = read_raster(path, bands=1)
-    data = est.data.astype(np.float64)
-    if est.nodata is not None and np.isfinite(est.nodata):
-        data[data == est.nodata] = np.nan
-    if without is not None:
-        data[read_raster(without, bands=1).data.astype(bool)] = np.nan
+    data, est = read_heights(path, without)
     if est.transform == truth.transform and est.shape == truth.shape:
         return data
     return resample_to_grid(data, est.transform, truth.transform, truth.shape, np.nan)
@@ -94,9 +89,9 @@ def evaluate_satellite(ws: Workspace, truth) -> dict:
                dsm_rmse_unaligned_m=raw.rmse_m)
     fused = e
     if ws.satellite("dsm_fill_mask.tif").exists():
-        fused = errors(ws.satellite("dsm.tif"), ws.satellite("dsm_fill_mask.tif"))[0]
+        fused, m_offset, _ = errors(ws.satellite("dsm.tif"), ws.satellite("dsm_fill_mask.tif"))
         out.update(measured_rmse_m=fused.rmse_m, measured_completeness=fused.within_1m,
-                   measured_coverage=fused.completeness)
+                   measured_coverage=fused.completeness, measured_offset_m=[round(v, 3) for v in m_offset])
     median = ws.satellite("dsm_median.tif")
     if median.exists():
         out["median_fusion_rmse_m"] = errors(median)[0].rmse_m
@@ -217,7 +212,10 @@ def evaluate_combined(ws: Workspace, truth, satellite_offset_m=None) -> dict:
         return {}
     cloud = read_las(fused)
     combined = combined_dsm_on_truth_grid(ws, truth, cloud)
-    sat = _dsm_on_truth_grid(ws.satellite("dsm.tif"), truth)
+    # the satellite's measured heights: the table is about what the ground adds to them
+    # (the filled cells are the satellite stage's guess, and the combined DSM's base is
+    # the measured DSM registration read)
+    sat = _dsm_on_truth_grid(ws.satellite("dsm.tif"), truth, ws.satellite("dsm_fill_mask.tif"))
     both = np.isfinite(combined) & np.isfinite(sat)
     # the ground cloud is registered to the satellite DSM, so both carry its absolute
     # offset: one alignment, found on the satellite DSM, serves both
@@ -392,7 +390,9 @@ def evaluate_workspace(ws: Workspace, cfg: Config, only: tuple[str, ...] | None 
     want = lambda s: only is None or s in only  # noqa: E731
     truth = _truth_dsm(ws)
     metrics: dict = {}
-    offset = lambda: metrics.get("satellite", {}).get("dsm_offset_m")  # noqa: E731  (known once satellite ran)
+    # the satellites' pointing offset, from the measured cells where the DSM was filled
+    offset = lambda: metrics.get("satellite", {}).get("measured_offset_m",  # noqa: E731  (known once satellite ran)
+                                                      metrics.get("satellite", {}).get("dsm_offset_m"))
     parts = (("satellite", lambda: evaluate_satellite(ws, truth)), ("ground", lambda: evaluate_ground(ws)),
              ("register", lambda: evaluate_registration(ws, offset())),
              ("mesh", lambda: evaluate_mesh(ws, cfg, offset())),

@@ -269,6 +269,22 @@ def read_raster(path: str | Path, bands: int | Sequence[int] | None = None,
     return _read(Path(path), bands, window, boundless=False)
 
 
+def read_heights(path: str | Path, without: str | Path | None = None) -> tuple[np.ndarray, Raster]:
+    """(first band as float64 with NaN for nodata, the raster). Cells set in the mask
+    raster `without` (same grid) are NaN too: a DSM's measured cells, its filled ones
+    left out."""
+    r = read_raster(path, bands=1)
+    z = np.asarray(r.data, np.float64).copy()
+    if r.nodata is not None and np.isfinite(r.nodata):
+        z[z == r.nodata] = np.nan
+    if without is not None and Path(without).exists():
+        m = read_raster(without, bands=1)
+        if m.shape != r.shape or m.transform != r.transform:
+            raise InputError(f"mask grid {m.shape} differs from the DSM's {r.shape}", without)
+        z[np.asarray(m.data) != 0] = np.nan
+    return z, r
+
+
 def read_window(path: str | Path, col0: int, row0: int, cols: int, rows: int) -> Raster:
     """Exactly (rows x cols) cells starting at GDAL cell (col0, row0), all bands.
 

@@ -55,14 +55,13 @@ def _read(ws, log) -> Inputs:
     import pyproj
 
     from crossview.io.colmap import read_colmap_model
-    from crossview.io.raster import read_raster
+    from crossview.io.raster import read_heights, read_raster
     from crossview.io.trajectory import read_tum
 
     dsm_path = ws.satellite("dsm.tif")
-    r = read_raster(dsm_path, bands=1)
-    z = np.asarray(r.data, np.float64).squeeze()
-    if r.nodata is not None and np.isfinite(r.nodata):
-        z[z == r.nodata] = np.nan
+    # the measured heights only: the ground is matched to what the satellites saw, not
+    # to the satellite stage's hole filling (and the combined DSM adds the ground to those)
+    z, r = read_heights(dsm_path, without=ws.satellite("dsm_fill_mask.tif"))
     if not np.isfinite(z).any():
         raise InputError("the DSM has no valid cell", dsm_path)
     if r.crs is None:

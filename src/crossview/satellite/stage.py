@@ -121,7 +121,9 @@ def run(ctx) -> None:
             ws.satellite("dsm_fill_mask.tif").unlink(missing_ok=True)      # a mask from an earlier run
         products.write_dsm(ws.satellite("dsm.tif"), grid, dsm)
     with rep.phase("orthophoto"):
-        ortho = products.write_orthos(ws, inv.views, rpcs, sources, grid, dsm)
+        # over the measured heights only: with colours placed by the filled cells' guessed
+        # heights the registration's road match ended at 1.38 m instead of 1.23 m (medium)
+        ortho = products.write_orthos(ws, inv.views, rpcs, sources, grid, measured)
     with rep.phase("cloud"):
         n_cloud = products.write_cloud(ws.satellite("cloud.las"), grid, measured, ortho)   # measured cells only
     rep.counts.update(images=len(inv.views), dropped=len(inv.dropped), pairs=len(pairs), tiles=len(tl),
