@@ -16,9 +16,11 @@ the height is the weighted median of the candidates (robust to the pairs that ar
 wrong at p: occlusions, shadows, fattened edges), polished by the weighted mean of
 the candidates within 2 height_sigma of it. A cell is kept when at least
 `min_support` different pairs measured it within height_sigma of that height (the
-median's rule: neighbours vote for the height, not for the cell's existence). Cells no pair measured stay nodata: filling them from
-similar-looking neighbours was measured to add more error (occlusions and shadows
-next to buildings) than cells.
+median's rule: neighbours vote for the height, not for the cell's existence). Cells no
+pair measured stay nodata here: filling them from similar-looking neighbours was
+measured to add more error (occlusions and shadows next to buildings) than cells. The
+stage fills the enclosed ones afterwards from the lowest surface around them
+(`inpaint.py`), and keeps the mask.
 """
 from __future__ import annotations
 
