@@ -96,14 +96,20 @@ def matcher_comparison(ws: Workspace, max_tiles: int = 2) -> dict:
     mesh = read_mesh(ws.truth("mesh.ply"))
     caster = RayCaster(mesh.vertices, mesh.faces)
     cam_l, cam_r = _true_camera(views[best["left"]]), _true_camera(views[best["right"]])
-    stats = {k: {"evals": 0, "full": 0, "secs": 0.0, "bad": [], "density": []} for k in ("sgm", "sgbm")}
+    # SGBM checks left-right inside its one aggregation (disp12MaxDiff); the stage's default
+    # check matches a second time from the right image. Our matcher with the same kind of
+    # check as SGBM's ("volume") is the like-for-like throughput; both are printed.
+    runs = {"sgm": ("sgm", cfg.sgm), "sgbm": ("sgbm", cfg.sgm)}
+    if cfg.sgm.lr_check != "volume":
+        runs["sgm_volume"] = ("sgm", cfg.sgm.model_copy(update={"lr_check": "volume"}))
+    stats = {k: {"evals": 0, "full": 0, "secs": 0.0, "bad": [], "density": []} for k in runs}
     for t in tiles(grid, cfg.sgm.tile_size_px, cfg.sgm.tile_overlap_px)[:max_tiles]:
         task = PairTileTask(0, image(best["left"]), image(best["right"]), rpc(best["left"]), rpc(best["right"]),
                             grid, t, tuple(rep["extra"]["height_range_m"]), cfg.sgm)
         rt = rectified_tile(task)
         truth = truth_disparity(rt, cam_l, cam_r, caster)
-        for name in stats:
-            m = matcher(name)(rt.left, rt.right, rt.rect.d_min, rt.rect.d_max, cfg.sgm, rt.left_mask, rt.right_mask)
+        for name, (kind, mcfg) in runs.items():
+            m = matcher(kind)(rt.left, rt.right, rt.rect.d_min, rt.rect.d_max, mcfg, rt.left_mask, rt.right_mask)
             s = stats[name]
             s["evals"] += m.evaluations
             s["full"] += int(rt.left_mask.sum()) * int(np.ceil(rt.rect.d_max - rt.rect.d_min))
@@ -112,10 +118,13 @@ def matcher_comparison(ws: Workspace, max_tiles: int = 2) -> dict:
             s["bad"].append(bad)
             s["density"].append(dens)
     out = {}
-    for name, key in (("sgm", "matcher"), ("sgbm", "sgbm")):
-        s = stats[name]
-        out[f"satellite.{'matcher_mdes' if name == 'sgm' else 'sgbm_hh_mdes'}"] = s["evals"] / max(s["secs"], 1e-9) / 1e6
-        out[f"satellite.{'bad_pixel_rate' if name == 'sgm' else 'sgbm_bad_pixel_rate'}"] = float(np.mean(s["bad"]))
+    names = {"sgm": ("matcher", "matcher_mdes", "bad_pixel_rate"),
+             "sgm_volume": ("matcher_volume_check", "matcher_volume_check_mdes", "matcher_volume_check_bad_pixel_rate"),
+             "sgbm": ("sgbm", "sgbm_hh_mdes", "sgbm_bad_pixel_rate")}
+    for name, s in stats.items():
+        key, mdes, bad = names[name]
+        out[f"satellite.{mdes}"] = s["evals"] / max(s["secs"], 1e-9) / 1e6
+        out[f"satellite.{bad}"] = float(np.mean(s["bad"]))
         # the full search volume over the time: what a single-level matcher would have had to do
         out[f"satellite.{key}_effective_mdes"] = s["full"] / max(s["secs"], 1e-9) / 1e6
         out[f"satellite.{key}_density"] = float(np.mean(s["density"]))
