@@ -54,3 +54,15 @@ def test_no_extrapolation_past_the_data_and_far_holes_stay_empty():
 def test_bad_direction_count_is_refused():
     with pytest.raises(ValueError):
         fill_from_lowest(np.zeros((3, 3), np.float32), 1.0, min_directions=17)
+
+
+def test_a_hole_on_a_slope_takes_the_slope_not_its_downhill_side():
+    rng = np.random.default_rng(2)
+    yy, xx = np.mgrid[0:100, 0:100]
+    terrain = (0.2 * xx + 0.002 * (xx - 50) ** 2).astype(np.float32)     # a curved 20 % slope
+    z = terrain + rng.normal(0, 0.2, terrain.shape).astype(np.float32)
+    z[30:70, 30:70] = np.nan
+    f, _ = fill_from_lowest(z, 1.0)
+    err = (f - terrain)[30:70, 30:70]
+    # the lowest ray alone is the downhill one: 3.5 m low on average here
+    assert abs(err.mean()) < 0.5 and np.sqrt((err ** 2).mean()) < 1.0, (err.mean(), np.sqrt((err ** 2).mean()))

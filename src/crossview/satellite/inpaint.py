@@ -19,7 +19,12 @@ Measured on medium, with the fused DSM's 60 % coverage:
 | most photo-consistent ray height (patch NCC / pixel colour across the views) | 5.1-7.1 m | 75-81 % |
 
 The RMSE rises because a third of the filled cells are roofs (a roof hole that
-reaches the street takes the street's height). A hole is filled only when at least
+reaches the street takes the street's height).
+
+On sloping terrain the lowest ray is the downhill one (a 40-cell hole on a 20 % slope
+came out 4.1 m low), so where all the rays' heights lie on one plane within `tol_m`
+(no step around the hole) the hole takes that plane instead (within 0.5 m on noisy,
+curved slopes; the city's numbers move by 0.03 points). A hole is filled only when at least
 `min_directions` rays find a height within `max_distance_m`, so the DSM is never
 extrapolated past the edge of the data; the caller keeps the mask of filled cells.
 """
@@ -33,6 +38,27 @@ DIRECTIONS = np.array([(0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1
                        (1, 2), (2, 1), (-1, 2), (-2, 1), (1, -2), (2, -1), (-1, -2), (-2, -1)], np.int64)
 
 
+@njit(cache=True)
+def _plane_at_centre(z, dx, dy, n, tol):
+    """The least-squares plane through the n ray ends at the hole (offsets dx, dy), NaN
+    unless every end lies within tol of it."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for k in range(n):
+        v = (1.0, dx[k], dy[k])
+        for r in range(3):
+            b[r] += v[r] * z[k]
+            for c in range(3):
+                A[r, c] += v[r] * v[c]
+    if abs(np.linalg.det(A)) < 1e-9:
+        return np.nan
+    p = np.linalg.solve(A, b)
+    for k in range(n):
+        if abs(z[k] - (p[0] + p[1] * dx[k] + p[2] * dy[k])) > tol:
+            return np.nan
+    return p[0]
+
+
 @njit(cache=True, parallel=True)
 def _fill(dsm, dirs, max_steps, tol, min_dirs):
     H, W = dsm.shape
@@ -40,6 +66,8 @@ def _fill(dsm, dirs, max_steps, tol, min_dirs):
     out = dsm.copy()
     for i in prange(H):
         hv = np.empty(K)
+        dx = np.empty(K)
+        dy = np.empty(K)
         for j in range(W):
             if np.isfinite(dsm[i, j]):
                 continue
@@ -54,9 +82,15 @@ def _fill(dsm, dirs, max_steps, tol, min_dirs):
                         break
                     if np.isfinite(dsm[y, x]):
                         hv[n] = dsm[y, x]
+                        dx[n] = x - j
+                        dy[n] = y - i
                         n += 1
                         break
             if n < min_dirs:
+                continue
+            h = _plane_at_centre(hv, dx, dy, n, tol)
+            if np.isfinite(h):
+                out[i, j] = h
                 continue
             srt = np.sort(hv[:n])
             m = 1
