@@ -18,7 +18,6 @@ def _block_beside_an_occlusion():
 def test_an_occluded_street_takes_the_ground_and_a_roof_hole_the_roof():
     z, truth = _block_beside_an_occlusion()
     f, filled = fill_from_lowest(z, 0.5)
-    assert filled.sum() == np.isnan(z).sum()
     street = np.s_[20:40, 35:41]
     # the nearest height westward is the roof: the ground must still win
     assert np.all(np.abs(f[street] - 100) < 0.6), f[street].max()
@@ -27,14 +26,35 @@ def test_an_occluded_street_takes_the_ground_and_a_roof_hole_the_roof():
     assert np.array_equal(filled, np.isnan(z))
 
 
-def test_the_fill_is_the_lowest_surface_not_its_lowest_sample():
+def test_a_flat_noisy_hole_takes_the_plane_through_its_surroundings():
     rng = np.random.default_rng(1)
     z = (50 + rng.normal(0, 0.3, (41, 41))).astype(np.float32)
     z[15:26, 15:26] = np.nan
     f, _ = fill_from_lowest(z, 0.5)
+    assert abs(np.median(f[15:26, 15:26]) - 50.0) < 0.15, np.median(f[15:26, 15:26])
+
+
+def test_beside_a_step_the_fill_is_the_lowest_surface_not_its_lowest_sample():
+    rng = np.random.default_rng(3)
+    z = (50 + rng.normal(0, 0.3, (41, 41))).astype(np.float32)
+    z[:, 26:] = 62.0                     # a roof east of the hole: no plane fits the rays
+    z[15:26, 15:26] = np.nan
+    f, _ = fill_from_lowest(z, 0.5)
     hole = f[15:26, 15:26]
-    # the median of the rays within 1 m of the lowest, not their minimum (biased ~0.5 m low)
-    assert abs(np.median(hole) - 50.0) < 0.25, np.median(hole)
+    # the median of the rays within 1 m of the lowest, not their minimum (~0.5 m low)
+    assert abs(np.median(hole) - 50.0) < 0.2 and hole.max() < 51.0, (np.median(hole), hole.max())
+
+
+def test_a_ray_stops_at_a_one_cell_thick_line_of_heights():
+    z = np.full((21, 21), np.nan, np.float32)
+    z[:, 12] = 30.0                      # a thin line of heights east of the hole
+    z[:, 0] = 30.0
+    z[0, :] = 30.0
+    z[20, :] = 30.0
+    z[:, 14:] = 10.0                     # lower ground beyond the line
+    f, filled = fill_from_lowest(z, 1.0, min_directions=8)
+    # a knight's move from column 11 would land on column 13 (low ground) and jump the line
+    assert filled[10, 11] and abs(f[10, 11] - 30.0) < 1e-3, f[10, 11]
 
 
 def test_no_extrapolation_past_the_data_and_far_holes_stay_empty():

@@ -88,7 +88,7 @@ def test_real_pleiades_pair_end_to_end(shared_data, tmp_path):
     print(f"s2p pair: tie residual {pairs['tie_residual_before_px']} -> {pairs['tie_residual_after_px']} px")
     assert pairs["tie_residual_after_px"] < 0.3
     rep = json.loads((sat / "report.json").read_text())
-    assert rep["counts"]["dsm_cells_valid"] > 0.6 * rep["counts"]["dsm_cells"]
+    assert rep["counts"]["dsm_cells_measured"] > 0.6 * rep["counts"]["dsm_cells"]     # before any filling
     import rasterio
     z = rasterio.open(sat / "dsm.tif").read(1)
     lo, hi = rep["extra"]["height_range_m"]

@@ -87,19 +87,19 @@ def evaluate_satellite(ws: Workspace, truth) -> dict:
     out.update(dsm_rmse_m=e.rmse_m, dsm_median_abs_m=e.median_abs_m, dsm_nmad_m=e.nmad_m,
                completeness=e.within_1m, coverage=e.completeness, dsm_offset_m=[round(v, 3) for v in offset],
                dsm_rmse_unaligned_m=raw.rmse_m)
-    fused = e
+    measured = e
     if ws.satellite("dsm_fill_mask.tif").exists():
-        fused, m_offset, _ = errors(ws.satellite("dsm.tif"), ws.satellite("dsm_fill_mask.tif"))
-        out.update(measured_rmse_m=fused.rmse_m, measured_completeness=fused.within_1m,
-                   measured_coverage=fused.completeness, measured_offset_m=[round(v, 3) for v in m_offset])
+        measured, m_offset, _ = errors(ws.satellite("dsm.tif"), ws.satellite("dsm_fill_mask.tif"))
+        out.update(measured_rmse_m=measured.rmse_m, measured_completeness=measured.within_1m,
+                   measured_coverage=measured.completeness, measured_offset_m=[round(v, 3) for v in m_offset])
     median = ws.satellite("dsm_median.tif")
     if median.exists():
         out["median_fusion_rmse_m"] = errors(median)[0].rmse_m
-        out["fusion_gain_vs_median"] = 1.0 - fused.rmse_m / out["median_fusion_rmse_m"]
+        out["fusion_gain_vs_median"] = 1.0 - measured.rmse_m / out["median_fusion_rmse_m"]
     pair_rmse = [errors(p)[0].rmse_m for p in sorted(ws.stage_dir("satellite").glob("pair_*/dsm.tif"))]
     if pair_rmse:
         out["best_pair_rmse_m"] = float(np.nanmin(pair_rmse))
-        out["fusion_gain_vs_best_pair"] = 1.0 - fused.rmse_m / out["best_pair_rmse_m"]
+        out["fusion_gain_vs_best_pair"] = 1.0 - measured.rmse_m / out["best_pair_rmse_m"]
     return out
 
 

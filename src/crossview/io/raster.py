@@ -269,14 +269,22 @@ def read_raster(path: str | Path, bands: int | Sequence[int] | None = None,
     return _read(Path(path), bands, window, boundless=False)
 
 
+# A DSM with filled holes says so in its tags, and names the mask of the filled cells.
+FILLED_CELLS_TAG = "CROSSVIEW_FILLED_CELLS"
+FILL_MASK_TAG = "CROSSVIEW_FILL_MASK"
+
+
 def read_heights(path: str | Path, without: str | Path | None = None) -> tuple[np.ndarray, Raster]:
     """(first band as float64 with NaN for nodata, the raster). Cells set in the mask
     raster `without` (same grid) are NaN too: a DSM's measured cells, its filled ones
-    left out."""
+    left out. A DSM whose tags say it has filled cells needs that mask."""
     r = read_raster(path, bands=1)
     z = np.asarray(r.data, np.float64).copy()
     if r.nodata is not None and np.isfinite(r.nodata):
         z[z == r.nodata] = np.nan
+    if without is not None and not Path(without).exists() and int(r.tags.get(FILLED_CELLS_TAG, "0")) > 0:
+        raise InputError(f"the DSM has {r.tags[FILLED_CELLS_TAG]} filled cells but their mask is missing "
+                         "(rerun the satellite stage)", without)
     if without is not None and Path(without).exists():
         m = read_raster(without, bands=1)
         if m.shape != r.shape or m.transform != r.transform:

@@ -13,7 +13,7 @@ Measured on medium, with the fused DSM's 60 % coverage:
 | fill | RMSE | within 1 m |
 |---|---|---|
 | none | 2.83 m | 57.2 % |
-| lowest surface of 16 rays (this) | 3.68 m | 85.3 % |
+| lowest surface of 16 rays (this) | 3.69 m | 85.3 % |
 | the 2nd / 3rd lowest ray | 4.24 / 4.88 m | 84.0 / 82.9 % |
 | lowest of the rays within 2-4x the nearest one's length | 5.6-7.1 m | 80.5-82.4 % |
 | most photo-consistent ray height (patch NCC / pixel colour across the views) | 5.1-7.1 m | 75-81 % |
@@ -73,11 +73,14 @@ def _fill(dsm, dirs, max_steps, tol, min_dirs):
                 continue
             n = 0
             for k in range(K):
-                y = np.int64(i)
-                x = np.int64(j)
-                for _ in range(max_steps[k]):
-                    y = y + dirs[k, 0]
-                    x = x + dirs[k, 1]
+                a = dirs[k, 0]
+                b = dirs[k, 1]
+                sub = max(abs(a), abs(b))
+                # one cell at a time (a knight's move visits the cell it passes), so a
+                # one-cell-thick line of heights stops the ray instead of being jumped
+                for t in range(1, max_steps[k] * sub + 1):
+                    y = np.int64(i) + np.int64(np.trunc(a * t / sub))
+                    x = np.int64(j) + np.int64(np.trunc(b * t / sub))
                     if y < 0 or x < 0 or y >= H or x >= W:
                         break
                     if np.isfinite(dsm[y, x]):

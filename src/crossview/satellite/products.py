@@ -50,8 +50,9 @@ def _crs(grid: Grid) -> str:
     return f"EPSG:{grid.epsg}"
 
 
-def write_dsm(path, grid: Grid, dsm: np.ndarray) -> None:
-    write_raster(path, Raster(dsm.astype(np.float32), grid.transform, _crs(grid), float("nan"), ("height",)))
+def write_dsm(path, grid: Grid, dsm: np.ndarray, tags: dict[str, str] | None = None) -> None:
+    write_raster(path, Raster(dsm.astype(np.float32), grid.transform, _crs(grid), float("nan"), ("height",),
+                              tags or {}))
     write_png_quicklook(path.with_suffix(".png"), dsm, cmap="terrain")
 
 

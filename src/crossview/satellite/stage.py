@@ -19,6 +19,7 @@ from crossview.satellite.consistency import reject_inconsistent
 from crossview.satellite.coregister import apply_shift, estimate_shift
 from crossview.satellite.fusion import adaptive_fusion, median_fusion
 from crossview.satellite.grid import tiles
+from crossview.io.raster import FILL_MASK_TAG, FILLED_CELLS_TAG
 from crossview.satellite.inpaint import fill_from_lowest
 from crossview.inputs import inspect_satellite_images
 from crossview.satellite.inventory import build_inventory
@@ -111,15 +112,19 @@ def run(ctx) -> None:
         else:
             dsm = med
         measured = dsm
+        mask_path = ws.satellite("dsm_fill_mask.tif")
+        mask_path.unlink(missing_ok=True)                      # a mask from an earlier run
         if cfg.fusion.fill_holes:
             dsm, filled = fill_from_lowest(dsm, grid.gsd, max_distance_m=cfg.fusion.fill_max_distance_m)
-            products.write_mask(ws.satellite("dsm_fill_mask.tif"), grid, filled)
             rep.counts.update(dsm_cells_filled=int(filled.sum()))
             log.info("satellite: %.1f %% of the DSM's cells measured, %.1f %% filled from the surface around them",
                      100 * np.isfinite(measured).mean(), 100 * filled.mean())
+            # the DSM names its mask: a reader that needs the measured cells fails loudly without it
+            products.write_dsm(ws.satellite("dsm.tif"), grid, dsm,
+                               {FILLED_CELLS_TAG: str(int(filled.sum())), FILL_MASK_TAG: mask_path.name})
+            products.write_mask(mask_path, grid, filled)
         else:
-            ws.satellite("dsm_fill_mask.tif").unlink(missing_ok=True)      # a mask from an earlier run
-        products.write_dsm(ws.satellite("dsm.tif"), grid, dsm)
+            products.write_dsm(ws.satellite("dsm.tif"), grid, dsm)
     with rep.phase("orthophoto"):
         # over the measured heights only: with colours placed by the filled cells' guessed
         # heights the registration's road match ended at 1.38 m instead of 1.23 m (medium)
