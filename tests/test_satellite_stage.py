@@ -43,6 +43,7 @@ def test_satellite_stage_on_the_small_city(synth_ws, tmp_path):
     # the independent left-right check trades cells for blunders: 3.10 m / 54.8 % within 1 m
     # with the check read from one summed volume, 2.57 m / 49.3 % with it
     assert m["measured_completeness"] > 0.45 and m["measured_rmse_m"] < 2.9, m
+    assert -0.2 < m["fusion_gain_vs_median_same_cells"] < 0.2 and -0.2 < m["fusion_gain_vs_best_pair_same_cells"] < 0.3, m
     # the holes filled from the lowest surface around them: most are occluded ground
     assert m["dsm_median_abs_m"] < 0.4 and m["completeness"] > m["measured_completeness"] + 0.15, m
     assert m["coverage"] > 0.95 and m["dsm_rmse_m"] < 1.5 * m["measured_rmse_m"], m

@@ -78,28 +78,41 @@ def evaluate_satellite(ws: Workspace, truth) -> dict:
     ref = truth.data.astype(np.float64)
     cell = abs(truth.transform.a)
 
-    def errors(path, without=None):
-        est = _dsm_on_truth_grid(path, truth, without)
+    def errors_of(est):
         moved, offset = align_to_reference(est, ref, cell)
         return dsm_errors(est, moved), offset, dsm_errors(est, ref)
 
-    e, offset, raw = errors(ws.satellite("dsm.tif"))
+    def gain_on_same_cells(fused, other):
+        # the DSMs cover different cells, and dropping doubtful cells lowers an RMSE
+        # without improving a height: compared on the cells both have
+        both = np.isfinite(fused) & np.isfinite(other)
+        f = errors_of(np.where(both, fused, np.nan))[0].rmse_m
+        return 1.0 - f / errors_of(np.where(both, other, np.nan))[0].rmse_m
+
+    dsm_path, mask_path = ws.satellite("dsm.tif"), ws.satellite("dsm_fill_mask.tif")
+    e, offset, raw = errors_of(_dsm_on_truth_grid(dsm_path, truth))
     out.update(dsm_rmse_m=e.rmse_m, dsm_median_abs_m=e.median_abs_m, dsm_nmad_m=e.nmad_m,
                completeness=e.within_1m, coverage=e.completeness, dsm_offset_m=[round(v, 3) for v in offset],
                dsm_rmse_unaligned_m=raw.rmse_m)
+    fused = _dsm_on_truth_grid(dsm_path, truth, mask_path if mask_path.exists() else None)
     measured = e
-    if ws.satellite("dsm_fill_mask.tif").exists():
-        measured, m_offset, _ = errors(ws.satellite("dsm.tif"), ws.satellite("dsm_fill_mask.tif"))
+    if mask_path.exists():
+        measured, m_offset, _ = errors_of(fused)
         out.update(measured_rmse_m=measured.rmse_m, measured_completeness=measured.within_1m,
                    measured_coverage=measured.completeness, measured_offset_m=[round(v, 3) for v in m_offset])
     median = ws.satellite("dsm_median.tif")
     if median.exists():
-        out["median_fusion_rmse_m"] = errors(median)[0].rmse_m
+        med = _dsm_on_truth_grid(median, truth)
+        out["median_fusion_rmse_m"] = errors_of(med)[0].rmse_m
         out["fusion_gain_vs_median"] = 1.0 - measured.rmse_m / out["median_fusion_rmse_m"]
-    pair_rmse = [errors(p)[0].rmse_m for p in sorted(ws.stage_dir("satellite").glob("pair_*/dsm.tif"))]
-    if pair_rmse:
-        out["best_pair_rmse_m"] = float(np.nanmin(pair_rmse))
+        out["fusion_gain_vs_median_same_cells"] = gain_on_same_cells(fused, med)
+    pairs = [_dsm_on_truth_grid(p, truth) for p in sorted(ws.stage_dir("satellite").glob("pair_*/dsm.tif"))]
+    if pairs:
+        pair_rmse = [errors_of(p)[0].rmse_m for p in pairs]
+        best = int(np.nanargmin(pair_rmse))
+        out["best_pair_rmse_m"] = float(pair_rmse[best])
         out["fusion_gain_vs_best_pair"] = 1.0 - measured.rmse_m / out["best_pair_rmse_m"]
+        out["fusion_gain_vs_best_pair_same_cells"] = gain_on_same_cells(fused, pairs[best])
     return out
 
 
