@@ -90,13 +90,14 @@ def evaluate_satellite(ws: Workspace, truth) -> dict:
         return 1.0 - f / errors_of(np.where(both, other, np.nan))[0].rmse_m
 
     dsm_path, mask_path = ws.satellite("dsm.tif"), ws.satellite("dsm_fill_mask.tif")
-    e, offset, raw = errors_of(_dsm_on_truth_grid(dsm_path, truth))
+    fused = _dsm_on_truth_grid(dsm_path, truth)
+    e, offset, raw = errors_of(fused)
     out.update(dsm_rmse_m=e.rmse_m, dsm_median_abs_m=e.median_abs_m, dsm_nmad_m=e.nmad_m,
                completeness=e.within_1m, coverage=e.completeness, dsm_offset_m=[round(v, 3) for v in offset],
                dsm_rmse_unaligned_m=raw.rmse_m)
-    fused = _dsm_on_truth_grid(dsm_path, truth, mask_path if mask_path.exists() else None)
     measured = e
     if mask_path.exists():
+        fused = _dsm_on_truth_grid(dsm_path, truth, mask_path)
         measured, m_offset, _ = errors_of(fused)
         out.update(measured_rmse_m=measured.rmse_m, measured_completeness=measured.within_1m,
                    measured_coverage=measured.completeness, measured_offset_m=[round(v, 3) for v in m_offset])

@@ -282,14 +282,17 @@ def read_heights(path: str | Path, without: str | Path | None = None) -> tuple[n
     z = np.asarray(r.data, np.float64).copy()
     if r.nodata is not None and np.isfinite(r.nodata):
         z[z == r.nodata] = np.nan
-    if without is not None and not Path(without).exists() and int(r.tags.get(FILLED_CELLS_TAG, "0")) > 0:
-        raise InputError(f"the DSM has {r.tags[FILLED_CELLS_TAG]} filled cells but their mask is missing "
-                         "(rerun the satellite stage)", without)
-    if without is not None and Path(without).exists():
-        m = read_raster(without, bands=1)
-        if m.shape != r.shape or m.transform != r.transform:
-            raise InputError(f"mask grid {m.shape} differs from the DSM's {r.shape}", without)
-        z[np.asarray(m.data) != 0] = np.nan
+    if without is None:
+        return z, r
+    if not Path(without).exists():
+        if int(r.tags.get(FILLED_CELLS_TAG, "0")) > 0:
+            raise InputError(f"the DSM has {r.tags[FILLED_CELLS_TAG]} filled cells but their mask is missing "
+                             "(rerun the satellite stage)", without)
+        return z, r
+    m = read_raster(without, bands=1)
+    if m.shape != r.shape or m.transform != r.transform:
+        raise InputError(f"mask grid {m.shape} differs from the DSM's {r.shape}", without)
+    z[np.asarray(m.data) != 0] = np.nan
     return z, r
 
 

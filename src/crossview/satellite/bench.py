@@ -99,16 +99,19 @@ def matcher_comparison(ws: Workspace, max_tiles: int = 2) -> dict:
     # SGBM checks left-right inside its one aggregation (disp12MaxDiff); the stage's default
     # check matches a second time from the right image. Our matcher with the same kind of
     # check as SGBM's ("volume") is the like-for-like throughput; both are printed.
-    runs = {"sgm": ("sgm", cfg.sgm), "sgbm": ("sgbm", cfg.sgm)}
+    # name -> (matcher, its config, the keys of its throughput and bad-pixel rate)
+    runs = {"matcher": ("sgm", cfg.sgm, "matcher_mdes", "bad_pixel_rate"),
+            "sgbm": ("sgbm", cfg.sgm, "sgbm_hh_mdes", "sgbm_bad_pixel_rate")}
     if cfg.sgm.lr_check != "volume":
-        runs["sgm_volume"] = ("sgm", cfg.sgm.model_copy(update={"lr_check": "volume"}))
+        runs["matcher_volume_check"] = ("sgm", cfg.sgm.model_copy(update={"lr_check": "volume"}),
+                                        "matcher_volume_check_mdes", "matcher_volume_check_bad_pixel_rate")
     stats = {k: {"evals": 0, "full": 0, "secs": 0.0, "bad": [], "density": []} for k in runs}
     for t in tiles(grid, cfg.sgm.tile_size_px, cfg.sgm.tile_overlap_px)[:max_tiles]:
         task = PairTileTask(0, image(best["left"]), image(best["right"]), rpc(best["left"]), rpc(best["right"]),
                             grid, t, tuple(rep["extra"]["height_range_m"]), cfg.sgm)
         rt = rectified_tile(task)
         truth = truth_disparity(rt, cam_l, cam_r, caster)
-        for name, (kind, mcfg) in runs.items():
+        for name, (kind, mcfg, _, _) in runs.items():
             m = matcher(kind)(rt.left, rt.right, rt.rect.d_min, rt.rect.d_max, mcfg, rt.left_mask, rt.right_mask)
             s = stats[name]
             s["evals"] += m.evaluations
@@ -118,11 +121,8 @@ def matcher_comparison(ws: Workspace, max_tiles: int = 2) -> dict:
             s["bad"].append(bad)
             s["density"].append(dens)
     out = {}
-    names = {"sgm": ("matcher", "matcher_mdes", "bad_pixel_rate"),
-             "sgm_volume": ("matcher_volume_check", "matcher_volume_check_mdes", "matcher_volume_check_bad_pixel_rate"),
-             "sgbm": ("sgbm", "sgbm_hh_mdes", "sgbm_bad_pixel_rate")}
-    for name, s in stats.items():
-        key, mdes, bad = names[name]
+    for key, s in stats.items():
+        mdes, bad = runs[key][2:]
         out[f"satellite.{mdes}"] = s["evals"] / max(s["secs"], 1e-9) / 1e6
         out[f"satellite.{bad}"] = float(np.mean(s["bad"]))
         # the full search volume over the time: what a single-level matcher would have had to do

@@ -111,7 +111,7 @@ def run(ctx) -> None:
                                      height_sigma_m=f.height_sigma_m, min_support=f.min_support)
         else:
             dsm = med
-        measured = dsm
+        measured, filled, tags = dsm, None, {}
         mask_path = ws.satellite("dsm_fill_mask.tif")
         mask_path.unlink(missing_ok=True)                      # a mask from an earlier run
         if cfg.fusion.fill_holes:
@@ -120,11 +120,10 @@ def run(ctx) -> None:
             log.info("satellite: %.1f %% of the DSM's cells measured, %.1f %% filled from the surface around them",
                      100 * np.isfinite(measured).mean(), 100 * filled.mean())
             # the DSM names its mask: a reader that needs the measured cells fails loudly without it
-            products.write_dsm(ws.satellite("dsm.tif"), grid, dsm,
-                               {FILLED_CELLS_TAG: str(int(filled.sum())), FILL_MASK_TAG: mask_path.name})
+            tags = {FILLED_CELLS_TAG: str(int(filled.sum())), FILL_MASK_TAG: mask_path.name}
+        products.write_dsm(ws.satellite("dsm.tif"), grid, dsm, tags)
+        if filled is not None:
             products.write_mask(mask_path, grid, filled)
-        else:
-            products.write_dsm(ws.satellite("dsm.tif"), grid, dsm)
     with rep.phase("orthophoto"):
         # over the measured heights only: with colours placed by the filled cells' guessed
         # heights the registration's road match ended at 1.38 m instead of 1.23 m (medium)
