@@ -134,3 +134,21 @@ def test_combined_dsm_beats_satellite_where_ground_points_are_exact(tmp_path):
 def test_evaluate_without_truth_is_exit_2(tmp_path):
     r = run_cli("evaluate", tmp_path)
     assert r.returncode == 2 and "truth" in r.stderr
+
+
+def test_report_maps_the_satellite_dsm_by_its_measured_cells(tmp_path):
+    from crossview.evaluation.report import dsm_layers
+    from crossview.evaluation.stage import _truth_dsm as truth_of
+    from crossview.io.raster import FILL_MASK_TAG, FILLED_CELLS_TAG
+    from crossview.workspace import Workspace
+
+    z = _truth_dsm(tmp_path)
+    mask = np.zeros(z.shape, np.uint8)
+    mask[10:30, 10:30] = 1                          # cells the stage filled
+    tags = {FILLED_CELLS_TAG: str(int(mask.sum())), FILL_MASK_TAG: "dsm_fill_mask.tif"}
+    write_raster(tmp_path / "satellite" / "dsm.tif", Raster(z.astype(np.float32), T, "EPSG:32617", float("nan"),
+                                                           tags=tags))
+    write_raster(tmp_path / "satellite" / "dsm_fill_mask.tif", Raster(mask, T, "EPSG:32617", None))
+    ws = Workspace(tmp_path)
+    sat = dsm_layers(ws, truth_of(ws))["satellite-only"]
+    assert np.isnan(sat[mask == 1]).all() and np.isfinite(sat[mask == 0]).all()

@@ -17,7 +17,7 @@ from crossview.config import Config  # noqa: E402
 from crossview.errors import InputError  # noqa: E402
 from crossview.evaluation.metrics import ate  # noqa: E402
 from crossview.executor import Executor  # noqa: E402
-from crossview.ground import features, frames as frame_checks  # noqa: E402
+from crossview.ground import features, frames as frame_checks, twoview  # noqa: E402
 from crossview.ground.finalize import segment_poses  # noqa: E402
 from crossview.ground.tracker import Tracker  # noqa: E402
 from crossview.geometry.pinhole import Intrinsics  # noqa: E402
@@ -48,6 +48,19 @@ def test_window_match_finds_shifted_keypoints():
     proj = kp[:100] + rng.normal(0, 2, (100, 2))
     q, k = features.window_match(proj, desc[:100], kp, desc, radius=8.0)
     assert len(q) >= 95 and np.all(q == k)
+
+
+def test_rotation_ransac_recovers_the_rotation_past_outliers():
+    rng = np.random.default_rng(3)
+    ra = rng.normal(size=(300, 3)) + [0, 0, 3]
+    R_true, _ = cv2.Rodrigues(np.array([0.02, -0.05, 0.01]))
+    rb = ra @ R_true.T + rng.normal(0, 0.002, (300, 3))
+    rb[:120] = rng.normal(size=(120, 3)) + [0, 0, 3]         # 40 % outliers
+    R = twoview.rotation_ransac(ra, rb, 0.01, iters=60)
+    assert R is not None and np.degrees(np.arccos((np.trace(R @ R_true.T) - 1) / 2)) < 0.1
+    # rays with no common rotation: no hypothesis gathers 30 % of them
+    noise = rng.normal(size=(300, 3)) + [0, 0, 3]
+    assert twoview.rotation_ransac(ra, noise, 0.01, iters=60) is None
 
 
 def test_frame_checks():

@@ -100,7 +100,9 @@ class BundleConfig(_Section):
                                    "keyframes cannot follow them, so off by default)")
     focal_min_rotation_deg: float = Field(15.0, ge=0, description="focal is refined once the keyframes' "
                                           "viewing directions span this much (forward motion alone cannot fix it)")
-    local_iterations: int = Field(10, ge=1)
+    local_iterations: int = Field(5, ge=1, description="5 iterations take a local BA's cost 94 % of the "
+                                  "way 10 do; 5 instead of 10 left the medium drive's ATE and focal error as "
+                                  "they were (0.139 / 0.87 % with the two caps below)")
     local_in_background: bool = Field(False, description="solve each keyframe's local BA in a worker "
                                       "process while the next frames are tracked, and apply it at the next "
                                       "keyframe (ORB-SLAM's local mapping; reproducible, the join point is "
@@ -108,8 +110,11 @@ class BundleConfig(_Section):
                                       "focal error 0.89 -> 1.06 % (small 0.63 -> 0.97 %), so off by default")
     local_join_frames: int | None = Field(None, ge=1, description="with local_in_background: apply the BA "
                                           "this many frames after its keyframe (None: at the next keyframe)")
-    full_iterations: int = Field(20, ge=1)
-    final_iterations: int = Field(50, ge=1, description="the full BA closing a segment")
+    full_iterations: int = Field(10, ge=1, description="a full BA while tracking")
+    final_iterations: int = Field(15, ge=1, description="each pass of the full BA closing a segment (RADIAL, "
+                                  "then OPENCV): past 15 iterations only low-parallax points still move, along "
+                                  "their rays; 50 moved the small city's cameras by at most 8 mm more, for 3.6x "
+                                  "the time")
 
 
 class DenseGroundConfig(_Section):

@@ -23,23 +23,34 @@ def _fig_png(fig) -> bytes:
     return buf.getvalue()
 
 
+def dsm_layers(ws: Workspace, truth) -> dict[str, np.ndarray]:
+    """The DSMs the error maps show, on the truth grid. The satellite DSM by its measured
+    cells, as in the metrics' satellite-only vs combined table: the combined DSM is built
+    on them, and the filled cells are the satellite stage's guess."""
+    from crossview.evaluation.stage import _dsm_on_truth_grid, combined_dsm_on_truth_grid
+
+    layers = {}
+    if ws.satellite("dsm.tif").exists():
+        layers["satellite-only"] = _dsm_on_truth_grid(ws.satellite("dsm.tif"), truth,
+                                                      ws.satellite("dsm_fill_mask.tif"))
+    if ws.registration("fused.las").exists():
+        layers["combined"] = combined_dsm_on_truth_grid(ws, truth)
+    return layers
+
+
 def _dsm_figures(ws: Workspace, metrics: dict) -> list[tuple[str, bytes]]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from crossview.evaluation.stage import _dsm_on_truth_grid, _truth_dsm, combined_dsm_on_truth_grid
+    from crossview.evaluation.stage import _truth_dsm
 
     truth = _truth_dsm(ws)
     if truth is None:
         return []
     ref = truth.data.astype(np.float64)
-    layers = {}
-    if ws.satellite("dsm.tif").exists():
-        layers["satellite-only"] = _dsm_on_truth_grid(ws.satellite("dsm.tif"), truth)
-    if ws.registration("fused.las").exists():
-        layers["combined"] = combined_dsm_on_truth_grid(ws, truth)
+    layers = dsm_layers(ws, truth)
     offset = metrics.get("satellite", {}).get("dsm_offset_m")
     if offset is not None:                  # error maps after the metrics' translation alignment
         from crossview.evaluation.stage import shift_reference
