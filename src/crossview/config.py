@@ -107,7 +107,8 @@ class BundleConfig(_Section):
                                       "process while the next frames are tracked, and apply it at the next "
                                       "keyframe (ORB-SLAM's local mapping; reproducible, the join point is "
                                       "fixed): medium tracking 716 -> 397 s, ATE 0.161 -> 0.134 %, but the "
-                                      "focal error 0.89 -> 1.06 % (small 0.63 -> 0.97 %), so off by default")
+                                      "focal error 0.89 -> 1.06 % (small 0.63 -> 0.97 %); with the iteration caps "
+                                      "below medium focal 1.05 %, small ATE 0.53 %: off by default")
     local_join_frames: int | None = Field(None, ge=1, description="with local_in_background: apply the BA "
                                           "this many frames after its keyframe (None: at the next keyframe)")
     full_iterations: int = Field(10, ge=1, description="a full BA while tracking")
