@@ -230,6 +230,9 @@ def test_read_heights_leaves_out_the_masked_cells(tmp_path):
     write_raster(tmp_path / "other.tif", Raster(np.zeros((2, 2), np.uint8), t, "EPSG:32617", None))
     with pytest.raises(InputError, match="other.tif"):
         read_heights(tmp_path / "dsm.tif", tmp_path / "other.tif")
+    write_raster(tmp_path / "utm18.tif", Raster(m, t, "EPSG:32618", None))      # same grid, other zone
+    with pytest.raises(InputError, match="CRS"):
+        read_heights(tmp_path / "dsm.tif", tmp_path / "utm18.tif")
     # a DSM that says it was filled cannot be read as measured without its mask
     from crossview.io.raster import FILLED_CELLS_TAG
     write_raster(tmp_path / "filled.tif", Raster(z, t, "EPSG:32617", -9999, ("height",), {FILLED_CELLS_TAG: "1"}))

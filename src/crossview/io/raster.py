@@ -292,6 +292,8 @@ def read_heights(path: str | Path, without: str | Path | None = None) -> tuple[n
     m = read_raster(without, bands=1)
     if m.shape != r.shape or m.transform != r.transform:
         raise InputError(f"mask grid {m.shape} differs from the DSM's {r.shape}", without)
+    if m.crs and r.crs and m.crs != r.crs:
+        raise InputError(f"mask CRS {m.crs} differs from the DSM's {r.crs}", without)
     z[np.asarray(m.data) != 0] = np.nan
     return z, r
 
