@@ -136,9 +136,9 @@ def rotation_ransac(ra: np.ndarray, rb: np.ndarray, max_angle: float, iters: int
     pairs = np.array([rng.choice(len(ra), 2, replace=False) for _ in range(iters)])
     R = _kabsch_batch(ra[pairs], rb[pairs])
     cos_thr = np.cos(max_angle)
-    counts = (np.einsum("nj,kij->kni", ra, R) * rb[None]).sum(2).__ge__(cos_thr).sum(1)
+    counts = ((np.einsum("nj,kij->kni", ra, R) * rb[None]).sum(2) >= cos_thr).sum(1)
     best = int(np.argmax(counts))          # the first of the best, as a sequential search keeps
-    if counts[best] == 0 or counts[best] < max(15, 0.3 * len(ra)):
+    if counts[best] < max(15, 0.3 * len(ra)):
         return None
     inl = ((ra @ R[best].T) * rb).sum(1) >= cos_thr
     return _kabsch(ra[inl], rb[inl])
