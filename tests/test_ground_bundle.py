@@ -134,3 +134,35 @@ def test_a_problem_solved_in_another_process_lands_bit_identical():
     assert np.linalg.norm(remote.keyframes[7].pose.t - poses[7].t) < 0.02
     # the map outside the window is untouched, and nothing is read back from it
     assert np.array_equal(remote.keyframes[0].pose.t, poses[0].t)
+
+
+def test_final_calibration_keeps_square_pixels_and_the_tangential_terms(monkeypatch):
+    """The closing BA's OPENCV pass may split fx and fy along a direction the data
+    hardly see; then the pixels are made square at their mean and p1 p2 are kept,
+    instead of falling back to the RADIAL pass (no tangential terms)."""
+    from crossview.config import GroundConfig
+    from crossview.ground.tracker import Segment, Tracker
+
+    K_tan = Intrinsics(480, 300, 250.0, 250.2, 241.0, 148.0, -0.25, 0.07, 0.0008, -0.0005)
+    rng = np.random.default_rng(1)
+    pts, poses = scene(rng, n_cams=12, n_pts=800)
+    smap = build_map(K_tan, pts, poses, rng, noise=0.5)
+    tracker = Tracker(Intrinsics(480, 300, 255.0, 255.0, 239.5, 149.5), GroundConfig())
+    tracker.seg = Segment(smap)
+    tracker.seg.full_bas = 3
+    opencv, solve = [], bundle.solve
+
+    def spy(problem):
+        sol = solve(problem)
+        if problem.model == "OPENCV":
+            opencv.append(sol)
+        return sol
+
+    monkeypatch.setattr(bundle, "solve", spy)
+    tracker._full(max_iterations=50, final=True)
+    free = opencv[0].K
+    assert abs(free.fx - free.fy) > 0.005 * free.fx      # the case this is about
+    K = tracker.K
+    assert K.fx == K.fy == 0.5 * (free.fx + free.fy)
+    assert abs(K.fx - 250.1) / 250.1 < 0.01
+    assert K.p1 > 0.0003 and K.p2 < -0.0002

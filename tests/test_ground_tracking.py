@@ -17,7 +17,7 @@ from crossview.config import Config  # noqa: E402
 from crossview.errors import InputError  # noqa: E402
 from crossview.evaluation.metrics import ate  # noqa: E402
 from crossview.executor import Executor  # noqa: E402
-from crossview.ground import features, frames as frame_checks, twoview  # noqa: E402
+from crossview.ground import features, frames as frame_checks, klt, twoview  # noqa: E402
 from crossview.ground.finalize import segment_poses  # noqa: E402
 from crossview.ground.tracker import Tracker  # noqa: E402
 from crossview.geometry.pinhole import Intrinsics  # noqa: E402
@@ -84,7 +84,25 @@ def test_tracker_registers_every_frame(corridor):
     ref = np.array([poses[p.frame].center for p in fp])
     path = np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()
     assert ate(c, ref)["rmse_m"] < 0.03 * path
-    assert tr.stats["flow_refined"] > 20 * N          # the flow refinement is on the tracked matches
+    # frames that cannot be keyframes are posed by the flow alone; on the others the
+    # descriptor matches are refined by it
+    assert tr.stats["flow_tracked"] >= N // 2
+    assert tr.stats["flow_refined"] > 20 * (N - tr.stats["flow_tracked"])
+
+
+def test_a_frame_the_flow_does_not_hold_takes_the_descriptor_path(corridor, monkeypatch):
+    imgs, poses = corridor
+    tr = Tracker(K_SCENE, _cfg().ground)
+    status, refine = [], klt.refine
+    for i, im in enumerate(imgs):
+        if i == 13:     # the flow loses every point of this frame
+            monkeypatch.setattr(klt, "refine", lambda p0, p1, prev, px, **kw: (np.asarray(px, float),
+                                                                               np.zeros(len(px), bool)))
+        status.append(tr.feed(i, i / 30, cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), im))
+        monkeypatch.setattr(klt, "refine", refine)
+    assert status[12:15] == ["tracked (flow)", "tracked", "tracked (flow)"]
+    fp = segment_poses(tr.finish()[0], tr.K)
+    assert [p.frame for p in fp] == list(range(N))
 
 
 @pytest.mark.parametrize("join", [None, 2])

@@ -177,6 +177,9 @@ class GroundConfig(_Section):
                               "previous frame: one consistent offset per track instead of fresh detector noise")
     flow_extend: bool = Field(True, description="map points the detector lost are followed by the same flow "
                               "and kept as keypoints (longer tracks)")
+    flow_track: bool = Field(True, description="frames that cannot become keyframes (keyframe_min_gap) are "
+                             "posed on the previous frame's points followed by optical flow, without features; a "
+                             "frame the flow does not hold takes the descriptor path")
     search_window_px: float = Field(20.0, gt=0, description="projection-guided search radius")
     min_tracked: int = Field(50, ge=6, description="below this a frame falls back to PnP-RANSAC")
     keyframe_min_ratio: float = Field(0.9, gt=0, le=1, description="new keyframe when tracked/ref below this")

@@ -169,6 +169,10 @@ class Tracker:
         br["linked"] = frame_a + LINK_FRAMES
 
     def feed(self, frame: int, time: float, gray: np.ndarray, bgr: np.ndarray) -> str:
+        if self._flow_trackable(frame):
+            status = self._flow_track(frame, time, gray, bgr)
+            if status is not None:
+                return status
         kp, desc = self.extract(gray)
         obs = _Obs(frame, time, kp, desc, _rgb_at(bgr, kp), gray)
         prev, self.prev_obs = self.prev_obs, obs
@@ -381,6 +385,60 @@ class Tracker:
         self.steps = (self.steps + [np.linalg.norm(pose.center - p_prev.center) / max(1, obs.frame - f_prev)])[-PLAUSIBLE_STEPS:]
         self.last = [(f_prev, p_prev), (obs.frame, pose)]
         return status
+
+    def _flow_trackable(self, frame: int) -> bool:
+        """A frame that cannot become a keyframe (fewer than `keyframe_min_gap` frames
+        since the last), while nothing else is in flight: no dead reckoning, no
+        background BA due before the next keyframe."""
+        src = self.flow_from
+        return (self.cfg.flow_track and self.seg is not None and self.bridge is None and src is not None
+                and src[0] is self.seg and frame - src[1] <= 2 and len(self.last) == 2
+                and self.since_kf + 1 < self.cfg.keyframe_min_gap
+                and not (self.b.local_join_frames and self._ba_pending is not None))
+
+    def _flow_track(self, frame: int, time: float, gray: np.ndarray, bgr: np.ndarray) -> str | None:
+        """Pose a frame between keyframes on the previous frame's map points followed by
+        optical flow alone, without detecting or matching features: the descriptor path
+        ends on the same flow positions (`_refine_by_flow`), and it is most of a frame's
+        time. None when the flow does not hold (a turn the velocity model misses, an
+        occlusion): the frame then takes the descriptor path."""
+        smap = self.seg.smap
+        _, _, prev_gray, pos = self.flow_from
+        pids = np.fromiter(pos, np.int64, len(pos))
+        prev_px = np.array(list(pos.values()), np.float64).reshape(-1, 2)
+        keep = smap.alive[pids]
+        pids, prev_px = pids[keep], prev_px[keep]
+        pred = self._predict(frame)
+        Xc = pred.apply(smap.xyz[pids])
+        front = Xc[:, 2] > 1e-3
+        pids, prev_px, Xc = pids[front], prev_px[front], Xc[front]
+        proj = self.K.project_cam(Xc)
+        inside = self.K.in_image(proj, margin=8)
+        pids, prev_px, proj = pids[inside], prev_px[inside], proj[inside]
+        if len(pids) < self.cfg.min_tracked:
+            return None
+        px, ok = klt.refine(prev_gray, gray, prev_px, proj, max_shift_px=self.cfg.search_window_px)
+        ok &= self.K.in_image(px, margin=2)
+        pids, px = pids[ok], px[ok]
+        if len(pids) < self.cfg.min_tracked:
+            return None
+        res = twoview.pnp_ransac(self.K, smap.xyz[pids], px, self.thr * 2, guess=pred)
+        if res is None:
+            return None
+        pose, inl = twoview.refine_pose(self.K, smap.xyz[pids], px, res[0], self.thr * 2)
+        if inl.sum() < self.cfg.min_tracked or not self._plausible(pose, frame):
+            return None
+        pids, px = pids[inl], px[inl]
+        obs = _Obs(frame, time, px, smap.desc[pids], _rgb_at(bgr, px), gray)
+        self.prev_obs_for_track, self.prev_obs = self.prev_obs, obs
+        self.flow_from = (self.seg, frame, gray, dict(zip(pids.tolist(), px.tolist())))
+        self.since_kf += 1
+        self._record(obs, pose, len(smap.keyframes) - 1, False, pids, px)
+        f_prev, p_prev = self.last[-1]
+        self.steps = (self.steps + [np.linalg.norm(pose.center - p_prev.center) / max(1, frame - f_prev)])[-PLAUSIBLE_STEPS:]
+        self.last = [(f_prev, p_prev), (frame, pose)]
+        self.stats["flow_tracked"] = self.stats.get("flow_tracked", 0) + 1
+        return "tracked (flow)"
 
     def _refine_by_flow(self, obs: _Obs, pose: SE3, pids: np.ndarray, rows: np.ndarray):
         """The matched keypoints moved to where optical flow takes each point from its
@@ -595,12 +653,18 @@ class Tracker:
         if final and calib and b.refine_principal_point and self._focal_observable():
             res = self._self_calibrating(self.K, refine_pp=True, **kw)
             if b.refine_distortion:
-                saved = smap.geometry()
                 res2 = self._self_calibrating(res.K, refine_pp=True, model="OPENCV", **kw)
                 if abs(res2.K.fx - res2.K.fy) < 0.005 * res2.K.fx:
                     res = res2
                 else:
-                    smap.restore_geometry(saved)
+                    # The pixel aspect is a near-null direction under forward motion: on the
+                    # small city fx and fy went 0.65 % low and 0.25 % high at a cost 1e-5 below
+                    # square pixels. Square pixels at their mean, p1 p2 kept: the RADIAL pass
+                    # has no tangential terms, and its focal took their share (-0.9 %; the
+                    # square OPENCV one -0.16 %).
+                    f = 0.5 * (res2.K.fx + res2.K.fy)
+                    res = self._self_calibrating(replace(res2.K, fx=f, fy=f), refine_pp=True, model="OPENCV",
+                                                 **dict(kw, refine_focal=False))
         else:
             res = self._self_calibrating(self.K, refine_pp=False, **kw)
         self.K = res.K
