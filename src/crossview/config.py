@@ -112,10 +112,10 @@ class BundleConfig(_Section):
     local_join_frames: int | None = Field(None, ge=1, description="with local_in_background: apply the BA "
                                           "this many frames after its keyframe (None: at the next keyframe)")
     full_iterations: int = Field(10, ge=1, description="a full BA while tracking")
-    final_iterations: int = Field(15, ge=1, description="each pass of the full BA closing a segment (RADIAL, "
-                                  "then OPENCV): past 15 iterations only low-parallax points still move, along "
-                                  "their rays; 50 moved the small city's cameras by at most 8 mm more, for 3.6x "
-                                  "the time")
+    final_iterations: int = Field(15, ge=1, description="the full BA closing a segment (OPENCV; a third of it "
+                                  "more when fx and fy split and the pixels are made square): past 15 iterations "
+                                  "only low-parallax points still move, along their rays; 50 moved the small city's "
+                                  "cameras by at most 8 mm more, for 3.6x the time")
 
 
 class DenseGroundConfig(_Section):

@@ -635,8 +635,8 @@ class Tracker:
 
     def _full(self, max_iterations: int, final: bool = False) -> None:
         """Full BA. The principal point trades against the rotations under forward
-        motion, so it is refined only by the final BA, which also frees p1 p2 (OPENCV);
-        that result is kept only if fx and fy stay together, else the RADIAL one."""
+        motion, so it is refined only by the final BA, which also frees p1 p2 (OPENCV)
+        and holds the pixels square when fx and fy split."""
         self._join_bundle()
         b = self.b
         smap = self.seg.smap
@@ -651,20 +651,17 @@ class Tracker:
             kw.update(priors=self.seg.height.priors,
                       prior_sigma_m=self.cfg.height_scale.prior_sigma * self.seg.height.h_ref)
         if final and calib and b.refine_principal_point and self._focal_observable():
-            res = self._self_calibrating(self.K, refine_pp=True, **kw)
-            if b.refine_distortion:
-                res2 = self._self_calibrating(res.K, refine_pp=True, model="OPENCV", **kw)
-                if abs(res2.K.fx - res2.K.fy) < 0.005 * res2.K.fx:
-                    res = res2
-                else:
-                    # The pixel aspect is a near-null direction under forward motion: on the
-                    # small city fx and fy went 0.65 % low and 0.25 % high at a cost 1e-5 below
-                    # square pixels. Square pixels at their mean, p1 p2 kept: the RADIAL pass
-                    # has no tangential terms, and its focal took their share (-0.9 %; the
-                    # square OPENCV one -0.16 %).
-                    f = 0.5 * (res2.K.fx + res2.K.fy)
-                    res = self._self_calibrating(replace(res2.K, fx=f, fy=f), refine_pp=True, model="OPENCV",
-                                                 **dict(kw, refine_focal=False))
+            model = "OPENCV" if b.refine_distortion else "RADIAL"
+            res = self._self_calibrating(self.K, refine_pp=True, model=model, **kw)
+            if abs(res.K.fx - res.K.fy) >= 0.005 * res.K.fx:
+                # The pixel aspect is a near-null direction under forward motion: on the small
+                # city fx and fy went 0.65 % low and 0.25 % high at a cost 1e-5 below square
+                # pixels. Square pixels at their mean, with p1 p2: -0.16 % against the truth
+                # (the RADIAL model, kept here until 2026-12-22, gave its focal the tangential
+                # terms' share: -0.9 %). The focal is fixed, so a few iterations settle the rest.
+                f = 0.5 * (res.K.fx + res.K.fy)
+                res = self._self_calibrating(replace(res.K, fx=f, fy=f), refine_pp=True, model=model,
+                                             **dict(kw, refine_focal=False, max_iterations=max(5, max_iterations // 3)))
         else:
             res = self._self_calibrating(self.K, refine_pp=False, **kw)
         self.K = res.K
