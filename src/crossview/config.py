@@ -103,12 +103,12 @@ class BundleConfig(_Section):
     local_iterations: int = Field(5, ge=1, description="5 iterations take a local BA's cost 94 % of the "
                                   "way 10 do; 5 instead of 10 left the medium drive's ATE and focal error as "
                                   "they were (0.139 / 0.87 % with the two caps below)")
-    local_in_background: bool = Field(False, description="solve each keyframe's local BA in a worker "
+    local_in_background: bool = Field(True, description="solve each keyframe's local BA in a worker "
                                       "process while the next frames are tracked, and apply it at the next "
                                       "keyframe (ORB-SLAM's local mapping; reproducible, the join point is "
-                                      "fixed): medium tracking 716 -> 397 s, ATE 0.161 -> 0.134 %, but the "
-                                      "focal error 0.89 -> 1.06 % (small 0.63 -> 0.97 %); with the iteration caps "
-                                      "below medium focal 1.05 %, small ATE 0.53 %: off by default")
+                                      "fixed): medium pose estimation 8.3 -> 10.6 frames/s at ATE 0.205 / "
+                                      "0.211 %, focal 0.13 / 0.28 % (off until 2026-12-22, when the final BA "
+                                      "still dropped p1 p2 and its focal error was 1.05 % this way)")
     local_join_frames: int | None = Field(None, ge=1, description="with local_in_background: apply the BA "
                                           "this many frames after its keyframe (None: at the next keyframe)")
     full_iterations: int = Field(10, ge=1, description="a full BA while tracking")

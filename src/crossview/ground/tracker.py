@@ -6,7 +6,8 @@ tracking: the pose is predicted with a constant-velocity model, local map points
 are projected and matched inside a window around their prediction, the pose
 comes from PnP-RANSAC seeded with the prediction and a motion-only refinement,
 redone after optical flow from the previous frame has refined the matched
-keypoints (`klt`).
+keypoints (`klt`). A frame that cannot become a keyframe is posed on that flow
+alone, without features (`flow_track`).
 A frame with too few matches falls back to brute-force matching against the last
 keyframes + PnP-RANSAC and becomes a keyframe; when that fails too the segment
 ends and a new one is initialized (never an exception).
