@@ -106,7 +106,7 @@ class BundleConfig(_Section):
     local_in_background: bool = Field(True, description="solve each keyframe's local BA in a worker "
                                       "process while the next frames are tracked, and apply it at the next "
                                       "keyframe (ORB-SLAM's local mapping; reproducible, the join point is "
-                                      "fixed): medium pose estimation 8.3 -> 10.6 frames/s at ATE 0.205 / "
+                                      "fixed): medium pose estimation 8.3 -> 11.6 frames/s at ATE 0.205 / "
                                       "0.211 %, focal 0.13 / 0.28 % (off until 2026-12-22, when the final BA "
                                       "still dropped p1 p2 and its focal error was 1.05 % this way)")
     local_join_frames: int | None = Field(None, ge=1, description="with local_in_background: apply the BA "
