@@ -222,8 +222,11 @@ class RegistrationConfig(_Section):
                                       "that test; 0 turns it off")
     min_matched_segments: int = Field(3, ge=1, description="fewer matched façade segments do not fix the "
                                       "registration: with GPS, the GPS track refined by ICP is used instead")
-    gps_agreement_m: float = Field(8.0, gt=0, description="with gps.csv: a boundary result farther (RMS, "
-                                   "horizontal) from the GPS track is replaced by the GPS track refined by ICP")
+    gps_agreement_m: float = Field(3.5, gt=0, description="with gps.csv: a boundary result farther (RMS, "
+                                   "horizontal) from the GPS track is replaced by the GPS track refined by ICP. "
+                                   "Medium: the bench's boundary result 2.82 m from the fixes puts the cameras "
+                                   "0.24 m from the truth; the real chain's 3.73 m, 3.89 m (GPS + ICP + road "
+                                   "match: 1.17 m); 8 m until 2026-12-22")
     gps_search_radius_m: float = Field(15.0, gt=0, description="with gps.csv: a segment is searched only this "
                                        "close to where the GPS track puts it (fix error + drift)")
     gps_max_rotation_deg: float = Field(10.0, gt=0, le=180, description="with gps.csv: rotations searched "
