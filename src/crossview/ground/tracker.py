@@ -383,9 +383,13 @@ class Tracker:
                 self._join_bundle()
                 moved = before.inverse().compose(kf.pose)
                 p_prev, pose = p_prev.compose(moved), pose.compose(moved)
-        self.steps = (self.steps + [np.linalg.norm(pose.center - p_prev.center) / max(1, obs.frame - f_prev)])[-PLAUSIBLE_STEPS:]
-        self.last = [(f_prev, p_prev), (obs.frame, pose)]
+        self._advance(f_prev, p_prev, obs.frame, pose)
         return status
+
+    def _advance(self, f_prev: int, p_prev: SE3, frame: int, pose: SE3) -> None:
+        """The velocity model and the recent speed move on to this frame."""
+        self.steps = (self.steps + [np.linalg.norm(pose.center - p_prev.center) / max(1, frame - f_prev)])[-PLAUSIBLE_STEPS:]
+        self.last = [(f_prev, p_prev), (frame, pose)]
 
     def _flow_trackable(self, frame: int) -> bool:
         """A frame that cannot become a keyframe (fewer than `keyframe_min_gap` frames
@@ -410,17 +414,7 @@ class Tracker:
         keep = smap.alive[pids]
         pids, prev_px = pids[keep], prev_px[keep]
         pred = self._predict(frame)
-        Xc = pred.apply(smap.xyz[pids])
-        front = Xc[:, 2] > 1e-3
-        pids, prev_px, Xc = pids[front], prev_px[front], Xc[front]
-        proj = self.K.project_cam(Xc)
-        inside = self.K.in_image(proj, margin=8)
-        pids, prev_px, proj = pids[inside], prev_px[inside], proj[inside]
-        if len(pids) < self.cfg.min_tracked:
-            return None
-        px, ok = klt.refine(prev_gray, gray, prev_px, proj, max_shift_px=self.cfg.search_window_px)
-        ok &= self.K.in_image(px, margin=2)
-        pids, px = pids[ok], px[ok]
+        pids, px = self._follow(pids, prev_px, pred, prev_gray, gray, self.cfg.search_window_px)
         if len(pids) < self.cfg.min_tracked:
             return None
         res = twoview.pnp_ransac(self.K, smap.xyz[pids], px, self.thr * 2, guess=pred)
@@ -435,9 +429,7 @@ class Tracker:
         self.flow_from = (self.seg, frame, gray, dict(zip(pids.tolist(), px.tolist())))
         self.since_kf += 1
         self._record(obs, pose, len(smap.keyframes) - 1, False, pids, px)
-        f_prev, p_prev = self.last[-1]
-        self.steps = (self.steps + [np.linalg.norm(pose.center - p_prev.center) / max(1, frame - f_prev)])[-PLAUSIBLE_STEPS:]
-        self.last = [(f_prev, p_prev), (frame, pose)]
+        self._advance(*self.last[-1], frame, pose)
         self.stats["flow_tracked"] = self.stats.get("flow_tracked", 0) + 1
         return "tracked (flow)"
 
@@ -474,24 +466,28 @@ class Tracker:
         lost = np.array([p for p in src[3] if p not in matched and smap.alive[p]], np.int64)
         if len(lost) == 0:
             return pids, rows
-        Xc = pose.apply(smap.xyz[lost])
-        front = Xc[:, 2] > 1e-3
-        lost, Xc = lost[front], Xc[front]
-        pred = self.K.project_cam(Xc)
-        inside = self.K.in_image(pred, margin=8)     # the flow window must fit
-        lost, pred = lost[inside], pred[inside]
-        if len(lost) == 0:
-            return pids, rows
-        prev_px = np.array([src[3][p] for p in lost.tolist()])
-        px, ok = klt.refine(src[2], obs.gray, prev_px, pred, max_shift_px=2 * self.thr)
-        ok &= self.K.in_image(px, margin=2)      # the flow may carry a point past the border
-        lost, px = lost[ok], px[ok]
+        prev_px = np.array([src[3][p] for p in lost.tolist()], np.float64).reshape(-1, 2)
+        lost, px = self._follow(lost, prev_px, pose, src[2], obs.gray, 2 * self.thr)
         n0 = len(obs.kp)
         obs.kp = np.vstack([obs.kp, px])
         obs.desc = np.vstack([obs.desc, smap.desc[lost]])
         obs.rgb = np.vstack([obs.rgb, smap.rgb[lost]])
         self.stats["flow_extended"] = self.stats.get("flow_extended", 0) + len(lost)
         return np.concatenate([pids, lost]), np.concatenate([rows, np.arange(n0, n0 + len(lost))])
+
+    def _follow(self, pids: np.ndarray, prev_px: np.ndarray, pose: SE3, prev_gray: np.ndarray,
+                gray: np.ndarray, max_shift_px: float) -> tuple[np.ndarray, np.ndarray]:
+        """Map points followed by optical flow from their previous positions, started at
+        their projection under `pose` and kept within `max_shift_px` of it: -> (pids, px)."""
+        Xc = pose.apply(self.seg.smap.xyz[pids])
+        front = Xc[:, 2] > 1e-3
+        pids, prev_px, Xc = pids[front], prev_px[front], Xc[front]
+        proj = self.K.project_cam(Xc)
+        inside = self.K.in_image(proj, margin=8)     # the flow window must fit
+        pids, prev_px, proj = pids[inside], prev_px[inside], proj[inside]
+        px, ok = klt.refine(prev_gray, gray, prev_px, proj, max_shift_px=max_shift_px)
+        ok &= self.K.in_image(px, margin=2)      # the flow may carry a point past the border
+        return pids[ok], px[ok]
 
     def _frame_rotation(self, prev: _Obs | None, obs: _Obs) -> np.ndarray | None:
         """Rotation from the previous frame (cam_obs from cam_prev), on a quarter of the
